@@ -1,0 +1,45 @@
+# Glissando: set-up, tests, demo and benchmarks. `make demo` and `make test` work on a fresh clone.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PIP    := $(PY) -m pip
+STAMP  := $(VENV)/.installed
+DEB_PACKAGES := libegl1 libgl1-mesa-dri
+
+.PHONY: setup test lint pytest demo bench clean
+
+setup: $(STAMP)
+
+# Debian packages for headless EGL rendering; installed only when missing (needs root + apt).
+.deb-check:
+	@missing=""; for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	    echo "installing Debian packages:$$missing"; apt-get update -qq && apt-get install -y -qq $$missing; \
+	  else echo "note: Debian packages$$missing missing; the EGL renderer falls back to embree"; fi; \
+	fi
+
+$(STAMP): pyproject.toml constraints.txt
+	@$(MAKE) --no-print-directory .deb-check
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	$(PIP) install -q -c constraints.txt -e ".[dev,export]"
+	@touch $(STAMP)
+
+lint: setup
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff format --check src tests benchmarks
+
+pytest: setup
+	$(VENV)/bin/pytest -q -n 2 --dist loadgroup
+
+test: lint pytest
+
+demo: setup
+	$(VENV)/bin/glissando demo --out runs/demo
+
+bench: setup
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

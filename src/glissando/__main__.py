@@ -1,0 +1,5 @@
+import sys
+
+from glissando.cli import main
+
+sys.exit(main())

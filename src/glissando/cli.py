@@ -1,0 +1,62 @@
+"""The ``glissando`` command line.
+
+Each subcommand lives in its own module under :mod:`glissando.commands` and exposes
+``register(subparsers)``, which adds an ``argparse`` sub-parser whose ``func`` default receives the
+parsed arguments and returns an exit code. Command modules import heavy dependencies (torch, the
+renderer) only inside ``func``, so ``glissando --help`` stays fast.
+
+``python -m glissando.cli ...`` and the ``glissando`` console script are the same program.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+from glissando import __version__
+from glissando.errors import UserError
+
+
+def _command_modules() -> list[str]:
+    import glissando.commands as commands
+
+    return sorted(m.name for m in pkgutil.iter_modules(commands.__path__) if not m.name.startswith("_"))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="glissando",
+        description=(
+            "Category-level 6D pose, metric size and 3D shape from a single RGB image "
+            "(Glissando-Net). Run `glissando COMMAND --help` for each command."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"glissando {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _command_modules():
+        module = importlib.import_module(f"glissando.commands.{name}")
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 0 if args.command is None else 2
+    try:
+        return int(args.func(args) or 0)
+    except UserError as err:
+        print(f"glissando {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"glissando {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
