@@ -1,0 +1,128 @@
+"""``glissando nocs-eval DIR [--iou legacy|exact] [--json OUT]``: NOCS mAP of results pickles.
+
+Scores a folder of per-image results pickles in the official NOCS layout (``results_*.pkl``, from
+any method) with :func:`glissando.metrics.nocs_map` and prints the table. Pickles are read only
+through :func:`glissando.io_pickle.restricted_load` (numpy arrays and builtins, nothing else).
+"""
+
+from __future__ import annotations
+
+#: Columns of the printed table (the NOCS paper's headline metrics).
+TABLE_COLUMNS = (
+    "IoU25",
+    "IoU50",
+    "IoU75",
+    "5deg2cm",
+    "5deg5cm",
+    "10deg2cm",
+    "10deg5cm",
+    "10deg10cm",
+)
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "nocs-eval",
+        help="NOCS 3D IoU and degree-cm mAP of a folder of results_*.pkl",
+        description=(
+            "Score per-image results pickles in the official NOCS layout (gt_class_ids, gt_RTs, "
+            "gt_scales, gt_handle_visibility, pred_class_ids, pred_RTs, pred_scales, "
+            "pred_scores) and print AP per class and mean, in percent. See docs/metrics.md."
+        ),
+    )
+    parser.add_argument("dir", metavar="DIR", help="folder holding results_*.pkl")
+    parser.add_argument(
+        "--iou",
+        choices=("legacy", "exact"),
+        default="legacy",
+        help="3D IoU: 'legacy' reproduces the official code (published numbers), 'exact' is the "
+        "true oriented-box IoU (default legacy)",
+    )
+    parser.add_argument("--json", default=None, metavar="OUT", help="also write the result as JSON")
+    parser.add_argument(
+        "--legacy-nan-match",
+        action="store_true",
+        help="reproduce the official rotation error exactly (no cosine clipping; NaN = match)",
+    )
+    parser.set_defaults(func=run)
+
+
+def load_results(folder) -> list[dict]:
+    """All per-image dicts of ``folder/results_*.pkl`` (sorted by name; a file may hold one dict or
+    a list of dicts)."""
+    from pathlib import Path
+
+    from glissando.errors import UserError
+    from glissando.io_pickle import restricted_load
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise UserError(f"{folder}: folder not found")
+    files = sorted(folder.glob("results_*.pkl"))
+    if not files:
+        raise UserError(f"{folder}: no results_*.pkl files")
+    results = []
+    for path in files:
+        data = restricted_load(path)
+        items = data if isinstance(data, list) else [data]
+        for item in items:
+            if not isinstance(item, dict):
+                raise UserError(f"{path}: expected a dict (or list of dicts), got {type(item)}")
+            results.append(item)
+    return results
+
+
+def format_table(result: dict) -> str:
+    """The per-class and mean APs in percent as a Markdown table."""
+    columns = [c for c in TABLE_COLUMNS if c in result["mAP"]]
+    header = "| class | n_gt | " + " | ".join(columns) + " |"
+    lines = [header, "|" + "---|" * (len(columns) + 2)]
+
+    def cell(v: float) -> str:
+        return "n/a" if v != v else f"{100 * v:.1f}"
+
+    for name in result["classes"]:
+        row = result["per_class"][name]
+        cells = " | ".join(cell(row[c]) for c in columns)
+        lines.append(f"| {name} | {result['num_gt'][name]} | {cells} |")
+    total = sum(result["num_gt"].values())
+    lines.append(
+        f"| **mean** | {total} | " + " | ".join(cell(result["mAP"][c]) for c in columns) + " |"
+    )
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    import json
+    import math
+    from pathlib import Path
+
+    from glissando.errors import UserError
+    from glissando.metrics import nocs_map
+
+    results = load_results(args.dir)
+    try:
+        out = nocs_map(results, iou=args.iou, legacy_nan_match=args.legacy_nan_match)
+    except UserError:
+        raise
+    except ValueError as err:
+        raise UserError(f"{args.dir}: {err}") from err
+    print(
+        f"NOCS mAP of {len(results)} images in {args.dir} (3D IoU: {args.iou}; pose pairs "
+        f"pre-matched at IoU > {out['pose_iou_threshold']}; AP in %)"
+    )
+    print(format_table(out))
+    if args.json:
+
+        def plain(v):
+            if isinstance(v, dict):
+                return {k: plain(x) for k, x in v.items()}
+            if isinstance(v, float) and math.isnan(v):
+                return None
+            return v
+
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(plain(out), indent=2) + "\n")
+        print(f"wrote {path}")
+    return 0

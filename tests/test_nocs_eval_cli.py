@@ -1,0 +1,164 @@
+"""Tests of the restricted unpickler (glissando.io_pickle) and the `glissando nocs-eval` CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+
+import numpy as np
+import pytest
+
+from glissando import metrics
+from glissando.cli import main
+from glissando.errors import UserError
+from glissando.geometry import compose_srt
+from glissando.io_pickle import restricted_load, restricted_loads
+
+
+class _Evil:
+    """Unpickling this runs ``os.system(command)`` under a plain ``pickle.load``."""
+
+    def __init__(self, command: str):
+        self.command = command
+
+    def __reduce__(self):
+        return (os.system, (self.command,))
+
+
+def _results_image(seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    n = 3
+    gt_RTs = np.stack(
+        [compose_srt(rng.uniform(0.1, 0.3), np.eye(3), rng.normal(size=3) * 0.2) for _ in range(n)]
+    )
+    pred_RTs = gt_RTs.copy()
+    pred_RTs[:, :3, 3] += rng.normal(scale=0.02, size=(n, 3))
+    return {
+        "image_path": f"data/real_test/scene_1/{seed:04d}",
+        "gt_class_ids": np.array([1, 3, 6], dtype=np.int32),
+        "gt_bboxes": np.zeros((n, 4), dtype=np.int32),
+        "gt_RTs": gt_RTs,
+        "gt_scales": rng.uniform(0.3, 0.7, (n, 3)),
+        "gt_handle_visibility": np.array([1, 1, 0]),
+        "pred_class_ids": np.array([1, 3, 6]),
+        "pred_RTs": pred_RTs,
+        "pred_scales": rng.uniform(0.3, 0.7, (n, 3)),
+        "pred_scores": np.array([0.9, 0.8, 0.7], dtype=np.float32),
+        "pred_bboxes": np.zeros((n, 4)),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# restricted unpickler
+
+
+@pytest.mark.parametrize("protocol", [0, 2, 3, 4, 5])
+def test_restricted_load_round_trips_numpy_and_builtins(tmp_path, protocol):
+    obj = {
+        "floats": np.arange(12.0).reshape(3, 4),
+        "transposed": np.arange(6, dtype=np.float32).reshape(2, 3).T,
+        "ints": np.array([1, 2], np.int32),
+        "strings": np.array(["a", "bc"]),
+        "objects": np.array([1, "s"], dtype=object),
+        "scalar": np.float32(2.5),
+        "int64": np.int64(7),
+        "nested": [1, 2.0, (3, "x"), {4, 5}, b"bytes", None, True, complex(1, 2)],
+    }
+    path = tmp_path / "gt.pkl"
+    path.write_bytes(pickle.dumps(obj, protocol=protocol))
+    back = restricted_load(path)
+    assert back.keys() == obj.keys()
+    for key in ("floats", "transposed", "ints", "strings", "objects"):
+        np.testing.assert_array_equal(back[key], obj[key])
+        assert back[key].dtype == obj[key].dtype
+    assert back["scalar"] == obj["scalar"] and back["scalar"].dtype == np.float32
+    assert back["int64"] == 7 and back["nested"] == obj["nested"]
+
+
+def test_restricted_load_maps_numpy_core_to_numpy_2(tmp_path):
+    # A protocol-2 pickle names its globals as text lines; rewrite them as NumPy 1 wrote them.
+    data = pickle.dumps({"a": np.arange(5.0)}, protocol=2)
+    if b"numpy._core" in data:
+        data = data.replace(b"numpy._core", b"numpy.core")
+    assert b"numpy.core.multiarray" in data
+    path = tmp_path / "numpy1.pkl"
+    path.write_bytes(data)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # importing numpy.core on NumPy 2 would warn
+        back = restricted_load(path)
+    np.testing.assert_array_equal(back["a"], np.arange(5.0))
+
+
+def test_restricted_load_refuses_os_system_without_running_it(tmp_path):
+    marker = tmp_path / "pwned"
+    path = tmp_path / "results_evil.pkl"
+    path.write_bytes(pickle.dumps({"x": _Evil(f"touch {marker}")}, protocol=2))
+    with pytest.raises(UserError) as info:
+        restricted_load(path)
+    message = str(info.value)
+    assert str(path) in message and "system" in message and "refusing" in message
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        pickle.dumps(eval, protocol=4),  # builtins.eval: a builtin, but not an inert type
+        pickle.dumps(getattr, protocol=2),
+        pickle.dumps(np.load, protocol=3),  # numpy, but not array reconstruction
+        pickle.dumps(_Evil("true"), protocol=0),
+    ],
+)
+def test_restricted_loads_refuses_other_globals(payload):
+    with pytest.raises(UserError, match="refusing to unpickle the global"):
+        restricted_loads(payload, "payload.pkl")
+
+
+def test_restricted_load_bad_files(tmp_path):
+    with pytest.raises(UserError, match="cannot read"):
+        restricted_load(tmp_path / "missing.pkl")
+    broken = tmp_path / "broken.pkl"
+    broken.write_bytes(pickle.dumps(np.arange(10.0))[:-7])
+    with pytest.raises(UserError, match="broken.pkl: not a readable pickle"):
+        restricted_load(broken)
+
+
+# --------------------------------------------------------------------------------------------------
+# CLI
+
+
+def test_nocs_eval_cli_scores_folder_and_writes_json(tmp_path, capsys):
+    images = [_results_image(seed) for seed in range(4)]
+    for i, image in enumerate(images):
+        (tmp_path / f"results_real_test_scene_1_{i:04d}.pkl").write_bytes(pickle.dumps(image))
+    (tmp_path / "ignored.pkl").write_bytes(pickle.dumps(_Evil("true")))  # not results_*.pkl
+    out_json = tmp_path / "out" / "map.json"
+    rc = main(["nocs-eval", str(tmp_path), "--iou", "exact", "--json", str(out_json)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "NOCS mAP of 4 images" in printed and "| **mean** |" in printed
+    assert "10deg10cm" in printed and "| mug | 4 |" in printed
+    data = json.loads(out_json.read_text())
+    want = metrics.nocs_map(images, iou="exact")
+    assert data["mAP"]["IoU25"] == pytest.approx(want["mAP"]["IoU25"])
+    assert data["mAP"]["10deg5cm"] == pytest.approx(want["mAP"]["10deg5cm"])
+    assert data["per_class"]["bowl"]["IoU50"] is None  # no ground truth: NaN -> null
+    assert data["iou"] == "exact"
+
+
+def test_nocs_eval_cli_user_errors(tmp_path, capsys):
+    assert main(["nocs-eval", str(tmp_path / "nope")]) == 2
+    assert "folder not found" in capsys.readouterr().err
+    assert main(["nocs-eval", str(tmp_path)]) == 2
+    assert "no results_*.pkl" in capsys.readouterr().err
+    marker = tmp_path / "pwned"
+    (tmp_path / "results_bad.pkl").write_bytes(pickle.dumps(_Evil(f"touch {marker}")))
+    assert main(["nocs-eval", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "results_bad.pkl" in err and "refusing" in err and not marker.exists()
+    (tmp_path / "results_bad.pkl").write_bytes(pickle.dumps({"gt_class_ids": np.ones(1)}))
+    assert main(["nocs-eval", str(tmp_path)]) == 2
+    assert "missing keys" in capsys.readouterr().err
