@@ -1,0 +1,102 @@
+"""``glissando export``: training checkpoint -> safetensors weights folder, or -> ONNX.
+
+- ``--format safetensors --out DIR``: ``DIR/model.safetensors`` + ``DIR/config.json`` (no pickle).
+- ``--format onnx --out model.onnx``: the inference graph (crop + ``K_crop`` -> points, quaternion
+  xyzw, translation m, scale m) with a dynamic batch axis, checked against PyTorch after export.
+See docs/inference.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from glissando.errors import UserError
+
+#: The post-export check warns above the first and fails above the second |ONNX - PyTorch|
+#: difference (an export bug gives errors of order 1; float32 rounding of a poorly conditioned
+#: network, e.g. GroupNorm over 2 channels, can reach 1e-4 on random inputs).
+VERIFY_WARN = 1e-4
+VERIFY_TOLERANCE = 1e-3
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "export",
+        help="convert a checkpoint to safetensors weights or export ONNX",
+        description=(
+            "Convert a training checkpoint (or a weights folder) into a safetensors weights "
+            "folder, or export the inference graph to ONNX for onnxruntime."
+        ),
+    )
+    parser.add_argument(
+        "model", metavar="MODEL", help="training checkpoint (.ckpt) or weights folder"
+    )
+    parser.add_argument("--format", choices=("safetensors", "onnx"), required=True)
+    parser.add_argument(
+        "--out", type=Path, required=True, help="output folder (safetensors) or .onnx file"
+    )
+    parser.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17)")
+    parser.add_argument(
+        "--dynamo",
+        action="store_true",
+        help="use the torch.export-based ONNX exporter (needs onnxscript) instead of TorchScript",
+    )
+    parser.add_argument(
+        "--no-verify", action="store_true", help="skip the ONNX vs PyTorch check after export"
+    )
+    parser.set_defaults(func=run)
+
+
+def verify_onnx(model, model_bytes: bytes, batch_sizes=(1, 4), seed: int = 0) -> float:
+    """Largest absolute difference between ONNX Runtime and PyTorch outputs on random crops."""
+    import numpy as np
+    import torch
+
+    from glissando.export import ONNX_OUTPUTS, _example_inputs, onnx_session
+
+    session = onnx_session(model_bytes)
+    worst = 0.0
+    generator = torch.Generator().manual_seed(seed)
+    for batch in batch_sizes:
+        image, K_crop = _example_inputs(model.config, batch)
+        image = torch.rand(image.shape, generator=generator)
+        with torch.inference_mode():
+            out = model(image, K_crop)
+        expected = [out.points, out.quaternion, out.translation, out.scale]
+        got = session.run(None, {"image": image.numpy(), "K_crop": K_crop.numpy()})
+        for name, e, g in zip(ONNX_OUTPUTS, expected, got):
+            if g.shape != tuple(e.shape):
+                raise UserError(f"ONNX output {name} has shape {g.shape}, expected {e.shape}")
+            worst = max(worst, float(np.abs(e.numpy() - g).max()))
+    return worst
+
+
+def run(args: argparse.Namespace) -> int:
+    from glissando.weights import load_model, save_pretrained
+
+    model, meta = load_model(args.model)
+    if args.format == "safetensors":
+        if args.out.suffix == ".onnx" or args.out.is_file():
+            raise UserError(f"--out: {args.out} must be a folder for --format safetensors")
+        save_pretrained(model, args.out, meta["categories"])
+        print(f"wrote {args.out}/model.safetensors and {args.out}/config.json")
+        return 0
+    from glissando.export import export_onnx
+
+    if args.out.suffix != ".onnx":
+        raise UserError(f"--out: {args.out} must be a .onnx file for --format onnx")
+    data = export_onnx(model, args.out, meta=meta, opset=args.opset, dynamo=args.dynamo)
+    print(f"wrote {args.out} ({len(data) / 1e6:.1f} MB, opset {args.opset})")
+    if not args.no_verify:
+        worst = verify_onnx(model, data)
+        print(f"check: max |onnxruntime - pytorch| = {worst:.2e} on random crops (batch 1 and 4)")
+        if worst > VERIFY_WARN:
+            print(f"warning: difference above {VERIFY_WARN:g} (float32 rounding?)", file=sys.stderr)
+        if worst > VERIFY_TOLERANCE:
+            raise UserError(
+                f"{args.out}: ONNX outputs differ from PyTorch by {worst:.2e} "
+                f"(> {VERIFY_TOLERANCE:g})"
+            )
+    return 0

@@ -1,0 +1,207 @@
+"""``glissando predict``: pose, size and shape of the objects in your own images.
+
+Writes, per image ``<stem>`` and object ``k``, ``OUT/<stem>/object_<k>/`` with ``pose.json``,
+``canonical.ply``, ``camera.ply`` and ``overlay.png``, plus ``OUT/<stem>/predictions.json``
+(every object) and ``OUT/<stem>/overlay.png`` (all objects). See docs/inference.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from glissando.errors import UserError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+HELP_EPILOG = """\
+objects come from --box (pixel-edge x0 y0 x1 y1: the whole WxH image is -0.5 -0.5 W-0.5 H-0.5),
+--mask (0 = background, each other value one object) or --detections (COCO-style JSON list of
+{"bbox": [x, y, w, h], "category_id": ..., "segmentation": RLE or mask path}). With --images DIR,
+each image <stem>.<ext> takes its objects from <stem>.json (detections) or <stem>_mask.png beside
+it; images with neither are skipped and counted. One --intrinsics applies to every image.
+"""
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "predict",
+        help="predict 6D pose, metric size and 3D shape of objects in images",
+        description=(
+            "Run a trained Glissando-Net on full images: crop each object (from a box, a mask or "
+            "a detection file), predict its canonical point cloud, rotation, translation (m) and "
+            "scale (m), and write pose.json, canonical.ply, camera.ply and overlay.png per object."
+        ),
+        epilog=HELP_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "model", metavar="MODEL", help="weights folder, training checkpoint (.ckpt) or .onnx"
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--image", type=Path, help="one image file")
+    source.add_argument("--images", type=Path, metavar="DIR", help="a folder of images")
+    parser.add_argument(
+        "--intrinsics",
+        nargs=4,
+        type=float,
+        required=True,
+        metavar=("FX", "FY", "CX", "CY"),
+        help="camera intrinsics in pixels (pixel centres at integers)",
+    )
+    objects = parser.add_mutually_exclusive_group()
+    objects.add_argument("--mask", type=Path, help="mask image (0 = background) for --image")
+    objects.add_argument(
+        "--box",
+        nargs=4,
+        type=float,
+        metavar=("X0", "Y0", "X1", "Y1"),
+        action="append",
+        help="object box for --image, pixel-edge coordinates (repeat for several objects)",
+    )
+    objects.add_argument("--detections", type=Path, help="COCO-style detection JSON for --image")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument(
+        "--backend", choices=("torch", "onnxruntime"), default="torch", help="inference engine"
+    )
+    parser.add_argument("--device", default="cpu", help="torch device (torch backend)")
+    parser.add_argument("--batch-size", type=int, default=16, help="crops per network call")
+    parser.add_argument(
+        "--crop-margin", type=float, default=None, help="relative crop margin (default: training's)"
+    )
+    parser.add_argument("--binary-ply", action="store_true", help="write binary PLY, not ASCII")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def _objects_for_image(image_path: Path, image_hw, args, folder_mode: bool):
+    """(boxes, categories, category ids, scores) of one image's objects."""
+    from glissando import geometry
+    from glissando.predict import masks_from_label_image, read_detections
+
+    if folder_mode:
+        detections_path = image_path.with_suffix(".json")
+        mask_path = image_path.with_name(f"{image_path.stem}_mask.png")
+        if detections_path.is_file():
+            detections = read_detections(detections_path, image_hw)
+        elif mask_path.is_file():
+            masks = masks_from_label_image(mask_path, image_hw)
+            return [geometry.mask_box(m) for m in masks], [None] * len(masks), [None] * len(masks)
+        else:
+            raise UserError(
+                f"{image_path}: no {detections_path.name} or {mask_path.name} beside it"
+            )
+    elif args.detections is not None:
+        detections = read_detections(args.detections, image_hw)
+    elif args.mask is not None:
+        masks = masks_from_label_image(args.mask, image_hw)
+        return [geometry.mask_box(m) for m in masks], [None] * len(masks), [None] * len(masks)
+    elif args.box:
+        return [list(b) for b in args.box], [None] * len(args.box), [None] * len(args.box)
+    else:
+        raise UserError("--image needs one of --box, --mask or --detections")
+    labels = [d.category if d.category is not None else d.category_id for d in detections]
+    return [d.box for d in detections], labels, [d.score for d in detections]
+
+
+def _write_outputs(image_path: Path, pixels, K, predictions, out_dir: Path, binary):
+    import json
+
+    import numpy as np
+    from PIL import Image
+
+    from glissando.predict import write_ply
+    from glissando.viz import draw_overlay, nocs_colors
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    image_u8 = np.round(pixels * 255.0).astype(np.uint8)
+    combined = image_u8
+    summary = []
+    for prediction in predictions:
+        folder = out_dir / f"object_{prediction.index:02d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        pose = prediction.pose_dict()
+        pose["image"] = str(image_path)
+        pose["K"] = K.tolist()
+        (folder / "pose.json").write_text(json.dumps(pose, indent=2) + "\n")
+        colors = nocs_colors(prediction.points_canonical)
+        write_ply(folder / "canonical.ply", prediction.points_canonical, colors, binary=binary)
+        write_ply(folder / "camera.ply", prediction.points_camera, colors, binary=binary)
+        args = (K, prediction.R, prediction.t, prediction.s, prediction.points_canonical)
+        Image.fromarray(draw_overlay(image_u8, *args)).save(folder / "overlay.png")
+        combined = draw_overlay(combined, *args)
+        summary.append(pose)
+    Image.fromarray(combined).save(out_dir / "overlay.png")
+    (out_dir / "predictions.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def _predict_one(predictor, image_path: Path, K, args, folder_mode: bool, out_root: Path) -> int:
+    from glissando.predict import load_image
+
+    pixels = load_image(image_path)
+    boxes, labels, scores = _objects_for_image(image_path, pixels.shape[:2], args, folder_mode)
+    if not boxes:
+        raise UserError(f"{image_path}: no objects (the detection list is empty)")
+    predictions = predictor.predict(pixels, K, boxes=boxes, categories=labels, scores=scores)
+    out_dir = out_root / image_path.stem
+    _write_outputs(image_path, pixels, K, predictions, out_dir, args.binary_ply)
+    return len(predictions)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from glissando.predict import DEFAULT_CROP_MARGIN, Predictor, check_intrinsics
+
+    K = check_intrinsics(args.intrinsics, "--intrinsics")
+    if args.batch_size <= 0:
+        raise UserError(f"--batch-size: must be positive, got {args.batch_size}")
+    folder_mode = args.images is not None
+    if folder_mode and (args.mask or args.box or args.detections):
+        raise UserError(
+            "--images: objects come from <stem>.json or <stem>_mask.png beside each image; "
+            "--mask, --box and --detections apply to --image only"
+        )
+    if folder_mode:
+        if not args.images.is_dir():
+            raise UserError(f"--images: {args.images} is not a folder")
+        images = sorted(
+            p
+            for p in args.images.iterdir()
+            if p.suffix.lower() in IMAGE_SUFFIXES and not p.stem.endswith("_mask")
+        )
+        if not images:
+            raise UserError(
+                f"--images: no image files ({', '.join(IMAGE_SUFFIXES)}) in {args.images}"
+            )
+    else:
+        images = [args.image]
+    predictor = Predictor.from_pretrained(
+        args.model,
+        backend=args.backend,
+        device=args.device,
+        batch_size=args.batch_size,
+        crop_margin=DEFAULT_CROP_MARGIN if args.crop_margin is None else args.crop_margin,
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    if not folder_mode:
+        count = _predict_one(predictor, images[0], K, args, False, args.out)
+        print(f"{images[0]}: {count} object(s) -> {args.out / images[0].stem}")
+        return 0
+    failures: list[str] = []
+    total = 0
+    bar = tqdm(images, desc="predict", unit="img", disable=args.no_progress or None)
+    for image_path in bar:
+        try:
+            total += _predict_one(predictor, image_path, K, args, True, args.out)
+        except UserError as err:
+            failures.append(str(err))
+            bar.write(f"skipped: {err}", file=sys.stderr)
+    print(
+        f"{len(images) - len(failures)} of {len(images)} image(s), {total} object(s) -> {args.out}"
+    )
+    if failures:
+        print(f"{len(failures)} image(s) skipped (see messages above)", file=sys.stderr)
+        return 2
+    return 0

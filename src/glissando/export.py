@@ -1,0 +1,217 @@
+"""ONNX export of Glissando-Net's inference graph.
+
+The exported graph is the network at inference (``z = 0``, decoder-side feature transforms only,
+no point encoder), with
+
+======================  ====================  ===============================================
+name                    shape / dtype         meaning
+======================  ====================  ===============================================
+input ``image``         (B, 3, H, W) float32  RGB crop in [0, 1]; normalisation is inside
+input ``K_crop``        (B, 3, 3) float32     the crop's intrinsics (pixel centres at integers)
+output ``points``       (B, N, 3) float32     canonical cloud (NOCS frame)
+output ``quaternion``   (B, 4) float32        rotation canonical -> camera, unit, **xyzw**
+output ``translation``  (B, 3) float32        object centre in the camera frame, metres
+output ``scale``        (B,) float32          metric tight-bbox diagonal, metres
+======================  ====================  ===============================================
+
+``B`` is a dynamic axis; ``(H, W)`` is the config's ``image_size``. The pose convention is
+``x_cam = scale * R(quaternion) @ x_can + translation``. The weights folder's ``config.json`` is
+stored in the model's metadata under :data:`ONNX_METADATA_KEY`, so
+``Predictor.from_pretrained("model.onnx", backend="onnxruntime")`` needs no other file.
+
+Two exporters exist in torch: the TorchScript-based one (``dynamo=False``, deprecated but
+complete) and the ``torch.export``-based one (``dynamo=True``, needs the ``onnxscript`` package).
+:func:`export_onnx` uses the TorchScript path by default and offers the other.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from glissando.errors import UserError
+
+ONNX_INPUTS = ("image", "K_crop")
+ONNX_OUTPUTS = ("points", "quaternion", "translation", "scale")
+ONNX_METADATA_KEY = "glissando_config"
+DEFAULT_OPSET = 17
+
+__all__ = ["export_onnx", "InferenceGraph", "read_onnx_config", "ONNX_INPUTS", "ONNX_OUTPUTS"]
+
+
+class InferenceGraph(torch.nn.Module):
+    """``GlissandoNet`` at inference as a tuple-returning module (what ONNX exports).
+
+    ``forward(image (B, 3, H, W), K_crop (B, 3, 3)) -> (points (B, N, 3), quaternion (B, 4) xyzw,
+    translation (B, 3) m, scale (B,) m)``.
+    """
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, image: torch.Tensor, K_crop: torch.Tensor):
+        out = self.model(image, K_crop)
+        return out.points, out.quaternion, out.translation, out.scale
+
+
+def _example_inputs(config, batch: int):
+    height, width = config.image_size
+    generator = torch.Generator().manual_seed(0)
+    image = torch.rand(batch, 3, height, width, generator=generator)
+    focal = 1.2 * max(height, width)
+    K_crop = torch.tensor(
+        [[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]]
+    ).expand(batch, 3, 3)
+    return image, K_crop.contiguous()
+
+
+def export_onnx(
+    model,
+    out: str | Path | None = None,
+    *,
+    meta: dict | None = None,
+    opset: int = DEFAULT_OPSET,
+    dynamo: bool = False,
+    categories: list[str] | None = None,
+) -> bytes:
+    """Export a ``GlissandoNet``'s inference graph to ONNX.
+
+    Args:
+        model: a ``GlissandoNet`` (put in eval mode; parameters are not changed).
+        out: file to write (``.onnx``); ``None`` only returns the bytes.
+        meta: the weights ``config.json`` content to embed (default: built from the model's config
+            and ``categories``).
+        opset: ONNX opset, ``>= 17``.
+        dynamo: use the ``torch.export``-based exporter (needs ``onnxscript``) instead of the
+            TorchScript-based one.
+        categories: category names, used when ``meta`` is None.
+
+    Returns:
+        The serialised ONNX model (also written to ``out`` when given).
+    """
+    import onnx
+
+    from glissando.weights import weights_config
+
+    if opset < 17:
+        raise UserError(f"--opset: ONNX export needs opset >= 17, got {opset}")
+    config = model.config
+    if meta is None:
+        meta = weights_config(config, categories or [])
+    model.eval()
+    graph = InferenceGraph(model).eval()
+    # Batch 2 at trace time, so that nothing specialises on a batch of 1.
+    example = _example_inputs(config, batch=2)
+    buffer = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        # The TorchScript exporter warns that it is deprecated; the choice is documented above.
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        warnings.filterwarnings("ignore", message=".*legacy TorchScript-based ONNX export.*")
+        warnings.filterwarnings("ignore", message=".*will be removed.*")
+        # Shape checks in forward() are constant for the traced (fixed) crop size: harmless.
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        if dynamo:
+            try:
+                import onnxscript  # noqa: F401
+            except ImportError as err:
+                raise UserError(
+                    "--dynamo: the torch.export-based ONNX exporter needs the 'onnxscript' "
+                    "package, which is not installed; use the default TorchScript exporter"
+                ) from err
+            batch = torch.export.Dim("batch", min=1)
+            program = torch.onnx.export(
+                graph,
+                example,
+                dynamo=True,
+                input_names=list(ONNX_INPUTS),
+                output_names=list(ONNX_OUTPUTS),
+                dynamic_shapes=({0: batch}, {0: batch}),
+                opset_version=opset,
+            )
+            program.save(buffer)
+        else:
+            dynamic = {name: {0: "batch"} for name in ONNX_INPUTS + ONNX_OUTPUTS}
+            torch.onnx.export(
+                graph,
+                example,
+                buffer,
+                dynamo=False,
+                input_names=list(ONNX_INPUTS),
+                output_names=list(ONNX_OUTPUTS),
+                dynamic_axes=dynamic,
+                opset_version=opset,
+                do_constant_folding=True,
+            )
+    proto = onnx.load_from_string(buffer.getvalue())
+    entry = proto.metadata_props.add()
+    entry.key = ONNX_METADATA_KEY
+    entry.value = json.dumps(meta)
+    proto.producer_name = "glissando"
+    onnx.checker.check_model(proto)
+    data = proto.SerializeToString()
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(data)
+    return data
+
+
+def read_onnx_config(session, source: str = "<onnx>") -> tuple[Any, dict]:
+    """The ``(GlissandoConfig, meta)`` embedded in an exported model's metadata.
+
+    Args:
+        session: an ``onnxruntime.InferenceSession``.
+        source: file name for error messages.
+    """
+    from glissando.model import GlissandoConfig
+
+    metadata = session.get_modelmeta().custom_metadata_map
+    if ONNX_METADATA_KEY not in metadata:
+        raise UserError(
+            f"{source}: ONNX model has no '{ONNX_METADATA_KEY}' metadata; export it with "
+            f"`glissando export MODEL --format onnx`"
+        )
+    try:
+        meta = json.loads(metadata[ONNX_METADATA_KEY])
+        config = GlissandoConfig.from_dict(meta["model"])
+    except (json.JSONDecodeError, KeyError, TypeError, UserError) as err:
+        raise UserError(f"{source}: invalid '{ONNX_METADATA_KEY}' metadata ({err})") from err
+    inputs = [i.name for i in session.get_inputs()]
+    outputs = [o.name for o in session.get_outputs()]
+    if inputs != list(ONNX_INPUTS) or outputs != list(ONNX_OUTPUTS):
+        raise UserError(
+            f"{source}: expected inputs {list(ONNX_INPUTS)} and outputs {list(ONNX_OUTPUTS)}, "
+            f"got {inputs} and {outputs}"
+        )
+    return config, meta
+
+
+def onnx_session(model_bytes_or_path, threads: int | None = None):
+    """An ``onnxruntime.InferenceSession`` on the CPU, with clear errors naming the file."""
+    try:
+        import onnxruntime as ort
+    except ImportError as err:
+        raise UserError(
+            "backend 'onnxruntime' needs the onnxruntime package: pip install 'glissando[export]'"
+        ) from err
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if threads is not None:
+        options.intra_op_num_threads = threads
+    source = model_bytes_or_path
+    if isinstance(source, str | Path):
+        path = Path(source)
+        if not path.is_file():
+            raise UserError(f"{path}: ONNX file not found")
+        source = str(path)
+    try:
+        return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+    except Exception as err:  # onnxruntime raises its own exception types
+        name = source if isinstance(source, str) else "<exported model>"
+        raise UserError(f"{name}: not a loadable ONNX model ({err})") from err

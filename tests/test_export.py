@@ -1,0 +1,192 @@
+"""ONNX export of the inference graph (glissando.export) and the onnxruntime backend."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("onnx", reason="ONNX export needs the [export] extra (onnx)")
+pytest.importorskip("onnxruntime", reason="ONNX tests need the [export] extra (onnxruntime)")
+
+from glissando.errors import UserError  # noqa: E402
+from glissando.export import ONNX_INPUTS, ONNX_OUTPUTS, export_onnx, onnx_session  # noqa: E402
+from glissando.model import GlissandoConfig, GlissandoNet  # noqa: E402
+from glissando.predict import Predictor  # noqa: E402
+from glissando.weights import save_pretrained, weights_config  # noqa: E402
+
+CATEGORIES = ["bottle", "bowl", "camera", "can", "laptop", "mug"]
+
+
+@pytest.fixture(scope="module")
+def model() -> GlissandoNet:
+    torch.manual_seed(0)
+    # tiny() normalises groups of 2 channels, which amplifies float32 rounding (kernels then
+    # differ by up to ~1e-4); groups of >= 4 channels keep the comparisons ~40x inside 1e-4.
+    net = GlissandoNet(GlissandoConfig.tiny().replace(gn_min_group_channels=4)).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    return net
+
+
+@pytest.fixture(scope="module")
+def onnx_bytes(model) -> bytes:
+    return export_onnx(model, meta=weights_config(model.config, CATEGORIES))
+
+
+def _random_inputs(config, batch: int, seed: int):
+    generator = torch.Generator().manual_seed(seed)
+    h, w = config.image_size
+    image = torch.rand(batch, 3, h, w, generator=generator)
+    focal = 30 + 40 * torch.rand(batch, 1, generator=generator)
+    centre = torch.rand(batch, 2, generator=generator) * torch.tensor([w, h])
+    K = torch.zeros(batch, 3, 3)
+    K[:, 0, 0] = focal[:, 0]
+    K[:, 1, 1] = focal[:, 0] * 1.05
+    K[:, 0, 2], K[:, 1, 2] = centre[:, 0], centre[:, 1]
+    K[:, 2, 2] = 1
+    return image, K
+
+
+@pytest.mark.parametrize("batch", [1, 4])
+def test_onnx_outputs_equal_pytorch(model, onnx_bytes, batch):
+    session = onnx_session(onnx_bytes)
+    assert [i.name for i in session.get_inputs()] == list(ONNX_INPUTS)
+    assert [o.name for o in session.get_outputs()] == list(ONNX_OUTPUTS)
+    for seed in range(3):
+        image, K = _random_inputs(model.config, batch, seed)
+        with torch.inference_mode():
+            out = model(image, K)
+        got = session.run(None, {"image": image.numpy(), "K_crop": K.numpy()})
+        expected = [out.points, out.quaternion, out.translation, out.scale]
+        for name, e, g in zip(ONNX_OUTPUTS, expected, got):
+            assert g.shape == tuple(e.shape), name
+            np.testing.assert_allclose(g, e.numpy(), atol=1e-4, rtol=0, err_msg=name)
+    # Different inputs give different outputs (the comparison is not vacuous).
+    other = session.run(
+        None, dict(zip(ONNX_INPUTS, (x.numpy() for x in _random_inputs(model.config, batch, 9))))
+    )
+    assert np.abs(other[0] - got[0]).max() > 1e-3
+
+
+def test_the_batch_axis_is_dynamic(onnx_bytes):
+    session = onnx_session(onnx_bytes)
+    assert session.get_inputs()[0].shape[0] == "batch"
+    assert all(o.shape[0] == "batch" for o in session.get_outputs())
+
+
+def test_onnxruntime_predictor_equals_torch_predictor(model, onnx_bytes, tmp_path):
+    from scipy.ndimage import gaussian_filter
+
+    noise = np.random.default_rng(0).uniform(0, 255, size=(120, 160, 3))
+    image = np.clip(gaussian_filter(noise, (4, 4, 0)) * 3 - 255, 0, 255).astype(np.uint8)
+    K = [150.0, 150.0, 80.0, 60.0]
+    boxes = [[20, 20, 70, 90], [90, 30, 150, 110], [5, 60, 40, 115]]
+    reference = Predictor(model, batch_size=2).predict(image, K, boxes=boxes)
+    in_memory = Predictor(model, backend="onnxruntime", batch_size=2).predict(image, K, boxes=boxes)
+    path = tmp_path / "model.onnx"
+    path.write_bytes(onnx_bytes)
+    from_file = Predictor.from_pretrained(path, batch_size=4)
+    assert from_file.backend == "onnxruntime" and from_file.categories == CATEGORIES
+    loaded = from_file.predict(image, K, boxes=boxes, categories=[6, None, "can"])
+    assert loaded[0].category == "mug" and loaded[2].category_id == 4
+    for results in (in_memory, loaded):
+        for a, b in zip(reference, results):
+            for field in ("points_canonical", "quaternion", "R", "t", "points_camera"):
+                np.testing.assert_allclose(getattr(a, field), getattr(b, field), atol=1e-4)
+            assert a.s == pytest.approx(b.s, abs=1e-4)
+
+
+def test_export_writes_a_file_and_embeds_the_config(model, tmp_path):
+    path = tmp_path / "sub" / "model.onnx"
+    data = export_onnx(model, path, categories=["mug"])
+    assert path.read_bytes() == data
+    from glissando.export import read_onnx_config
+
+    config, meta = read_onnx_config(onnx_session(path), str(path))
+    assert config == model.config and meta["categories"] == ["mug"]
+
+
+def test_bad_onnx_files_are_reported(tmp_path):
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"\x00\x01 not a protobuf" * 10)
+    with pytest.raises(UserError, match=r"junk\.onnx"):
+        Predictor.from_pretrained(junk)
+    with pytest.raises(UserError, match="not found"):
+        Predictor.from_pretrained(tmp_path / "missing.onnx")
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_foreign_onnx_model_without_metadata_is_rejected(tmp_path):
+    class Tiny(torch.nn.Module):
+        def forward(self, x):
+            return x * 2
+
+    path = tmp_path / "foreign.onnx"
+    torch.onnx.export(Tiny(), (torch.rand(1, 3),), str(path), dynamo=False, opset_version=17)
+    with pytest.raises(UserError, match=r"foreign\.onnx.*metadata"):
+        Predictor.from_pretrained(path)
+
+
+def test_opset_below_17_is_refused(model):
+    with pytest.raises(UserError, match="opset"):
+        export_onnx(model, opset=13)
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("onnxscript") is not None, reason="onnxscript installed"
+)
+def test_dynamo_exporter_explains_the_missing_dependency(model):
+    with pytest.raises(UserError, match="onnxscript"):
+        export_onnx(model, dynamo=True)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("onnxscript") is None, reason="needs onnxscript")
+def test_dynamo_exporter_matches_pytorch(model):
+    session = onnx_session(export_onnx(model, dynamo=True, opset=18))
+    for batch in (1, 4):
+        image, K = _random_inputs(model.config, batch, 0)
+        with torch.inference_mode():
+            out = model(image, K)
+        got = session.run(None, {"image": image.numpy(), "K_crop": K.numpy()})
+        np.testing.assert_allclose(got[0], out.points.numpy(), atol=1e-4)
+
+
+@pytest.mark.slow
+def test_cli_export_onnx_and_safetensors(model, tmp_path, capsys):
+    from glissando import cli
+
+    save_pretrained(model, tmp_path / "w", CATEGORIES)
+    assert (
+        cli.main(
+            ["export", str(tmp_path / "w"), "--format", "onnx", "--out", str(tmp_path / "m.onnx")]
+        )
+        == 0
+    )
+    assert "max |onnxruntime - pytorch|" in capsys.readouterr().out
+    predictor = Predictor.from_pretrained(tmp_path / "m.onnx")
+    assert predictor.config == model.config
+    assert (
+        cli.main(
+            [
+                "export",
+                str(tmp_path / "w"),
+                "--format",
+                "safetensors",
+                "--out",
+                str(tmp_path / "copy"),
+            ]
+        )
+        == 0
+    )
+    assert (tmp_path / "copy" / "model.safetensors").is_file()
+    assert (
+        cli.main(
+            ["export", str(tmp_path / "w"), "--format", "onnx", "--out", str(tmp_path / "m.txt")]
+        )
+        == 2
+    )
+    assert ".onnx" in capsys.readouterr().err

@@ -1,0 +1,193 @@
+"""``glissando predict``: every output file, folder mode, and clear errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from glissando import cli
+from glissando.model import GlissandoConfig, GlissandoNet
+from glissando.predict import rle_encode
+from glissando.weights import save_pretrained
+
+CATEGORIES = ["bottle", "bowl", "camera", "can", "laptop", "mug"]
+INTRINSICS = ["150", "150", "79.5", "59.5"]
+OBJECT_FILES = ("pose.json", "canonical.ply", "camera.ply", "overlay.png")
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    torch.manual_seed(0)
+    model = GlissandoNet(GlissandoConfig.tiny()).eval()
+    folder = tmp_path_factory.mktemp("weights")
+    save_pretrained(model, folder, CATEGORIES)
+    return folder
+
+
+def _image() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return rng.integers(0, 256, size=(120, 160, 3), dtype=np.uint8)
+
+
+def _labels() -> np.ndarray:
+    labels = np.zeros((120, 160), np.uint8)
+    labels[20:60, 30:70] = 1
+    labels[70:110, 90:150] = 2
+    return labels
+
+
+def _read_ply_xyz(path) -> np.ndarray:
+    lines = path.read_text().splitlines()
+    start = lines.index("end_header") + 1
+    return np.array([[float(v) for v in line.split()[:3]] for line in lines[start:]])
+
+
+def _check_object_folder(folder) -> dict:
+    for name in OBJECT_FILES:
+        assert (folder / name).is_file(), f"{folder / name} missing"
+    pose = json.loads((folder / "pose.json").read_text())
+    assert pose["quaternion_order"] == "xyzw" and len(pose["quaternion"]) == 4
+    R, t, s = np.array(pose["R"]), np.array(pose["t"]), pose["s"]
+    assert R.shape == (3, 3) and t.shape == (3,) and s > 0
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+    canonical = _read_ply_xyz(folder / "canonical.ply")
+    camera = _read_ply_xyz(folder / "camera.ply")
+    assert canonical.shape == (pose["num_points"], 3)
+    np.testing.assert_allclose(camera, s * canonical @ R.T + t, atol=1e-5)
+    overlay = np.asarray(Image.open(folder / "overlay.png"))
+    assert overlay.shape == (120, 160, 3)
+    return pose
+
+
+def test_mask_input_writes_every_file(weights, tmp_path, capsys):
+    Image.fromarray(_image()).save(tmp_path / "scene.png")
+    Image.fromarray(_labels()).save(tmp_path / "labels.png")
+    out = tmp_path / "out"
+    args = ["predict", str(weights), "--image", str(tmp_path / "scene.png"), "--intrinsics",
+            *INTRINSICS, "--mask", str(tmp_path / "labels.png"), "--out", str(out)]  # fmt: skip
+    assert cli.main(args) == 0
+    assert "2 object(s)" in capsys.readouterr().out
+    poses = [_check_object_folder(out / "scene" / f"object_{k:02d}") for k in range(2)]
+    np.testing.assert_allclose(poses[0]["object_box_xyxy"], [29.5, 19.5, 69.5, 59.5])
+    assert poses[0]["K"] == [[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]]
+    summary = json.loads((out / "scene" / "predictions.json").read_text())
+    assert len(summary) == 2 and (out / "scene" / "overlay.png").is_file()
+    # The overlay shows something where the object is.
+    overlay = np.asarray(Image.open(out / "scene" / "object_00" / "overlay.png"))
+    assert (overlay != _image()).any()
+
+
+def test_boxes_and_binary_ply(weights, tmp_path):
+    Image.fromarray(_image()).save(tmp_path / "scene.png")
+    out = tmp_path / "out"
+    args = ["predict", str(weights), "--image", str(tmp_path / "scene.png"), "--intrinsics",
+            *INTRINSICS, "--box", "10", "10", "60", "70", "--box", "80", "20", "150", "100",
+            "--out", str(out), "--binary-ply"]  # fmt: skip
+    assert cli.main(args) == 0
+    for k in range(2):
+        folder = out / "scene" / f"object_{k:02d}"
+        assert all((folder / name).is_file() for name in OBJECT_FILES)
+        assert b"binary_little_endian" in (folder / "camera.ply").read_bytes()[:100]
+
+
+def test_detections_with_rle_and_categories(weights, tmp_path):
+    Image.fromarray(_image()).save(tmp_path / "scene.png")
+    detections = [
+        {"bbox": [30, 20, 40, 40], "category_id": 6, "score": 0.9},
+        {"segmentation": rle_encode(_labels() == 2), "category_id": 4},
+    ]
+    (tmp_path / "dets.json").write_text(json.dumps(detections))
+    out = tmp_path / "out"
+    args = ["predict", str(weights), "--image", str(tmp_path / "scene.png"), "--intrinsics",
+            *INTRINSICS, "--detections", str(tmp_path / "dets.json"),
+            "--out", str(out)]  # fmt: skip
+    assert cli.main(args) == 0
+    first = _check_object_folder(out / "scene" / "object_00")
+    second = _check_object_folder(out / "scene" / "object_01")
+    assert (first["category"], first["category_id"], first["score"]) == ("mug", 6, 0.9)
+    assert (second["category"], second["score"]) == ("can", None)
+    np.testing.assert_allclose(second["object_box_xyxy"], [89.5, 69.5, 149.5, 109.5])
+
+
+def test_folder_mode_skips_and_counts_images_without_objects(weights, tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    Image.fromarray(_image()).save(images / "a.png")
+    (images / "a.json").write_text(json.dumps([{"bbox": [10, 10, 50, 50]}]))
+    Image.fromarray(_image()[::-1].copy()).save(images / "b.png")
+    Image.fromarray(_labels()).save(images / "b_mask.png")
+    out = tmp_path / "out"
+    args = ["predict", str(weights), "--images", str(images), "--intrinsics", *INTRINSICS,
+            "--out", str(out), "--no-progress"]  # fmt: skip
+    assert cli.main(args) == 0
+    _check_object_folder(out / "a" / "object_00")
+    _check_object_folder(out / "b" / "object_01")
+    assert not (out / "b_mask").exists()  # masks are not taken for images
+    Image.fromarray(_image()).save(images / "c.png")  # no c.json, no c_mask.png
+    assert cli.main(args) == 2
+    captured = capsys.readouterr()
+    assert "c.png: no c.json or c_mask.png" in captured.err
+    assert "2 of 3 image(s)" in captured.out
+
+
+def _run_error(weights, tmp_path, extra, image=None):
+    path = tmp_path / "scene.png"
+    Image.fromarray(_image() if image is None else image).save(path)
+    args = ["predict", str(weights), "--image", str(path), "--out", str(tmp_path / "out"), *extra]
+    return cli.main(args)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--intrinsics", "0", "150", "80", "60", "--box", "1", "1", "9", "9"], "focal lengths"),
+        (["--intrinsics", "nan", "150", "80", "60", "--box", "1", "1", "9", "9"], "NaN"),
+        ([*["--intrinsics", *INTRINSICS], "--box", "100", "10", "200", "50"], "not inside"),
+        ([*["--intrinsics", *INTRINSICS], "--box", "10", "10", "5", "50"], "positive area"),
+        ([*["--intrinsics", *INTRINSICS]], "needs one of --box, --mask or --detections"),
+    ],
+)
+def test_bad_arguments_exit_2_with_a_clear_message(weights, tmp_path, capsys, extra, message):
+    assert _run_error(weights, tmp_path, extra) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_empty_mask_exits_2(weights, tmp_path, capsys):
+    Image.fromarray(np.zeros((120, 160), np.uint8)).save(tmp_path / "empty_mask.png")
+    extra = ["--intrinsics", *INTRINSICS, "--mask", str(tmp_path / "empty_mask.png")]
+    assert _run_error(weights, tmp_path, extra) == 2
+    assert "empty_mask.png: mask is empty" in capsys.readouterr().err
+    Image.fromarray(np.ones((50, 50), np.uint8)).save(tmp_path / "small_mask.png")
+    extra = ["--intrinsics", *INTRINSICS, "--mask", str(tmp_path / "small_mask.png")]
+    assert _run_error(weights, tmp_path, extra) == 2
+    assert "does not match the image size" in capsys.readouterr().err
+
+
+def test_truncated_png_exits_2_from_the_console(weights, tmp_path):
+    path = tmp_path / "broken.png"
+    Image.fromarray(_image()).save(path)
+    path.write_bytes(path.read_bytes()[:3000])
+    result = subprocess.run(
+        [sys.executable, "-m", "glissando.cli", "predict", str(weights), "--image", str(path),
+         "--intrinsics", *INTRINSICS, "--box", "1", "1", "9", "9", "--out", str(tmp_path / "o")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 2, result.stderr
+    assert "broken.png: cannot read image" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_missing_model_exits_2(tmp_path, capsys):
+    Image.fromarray(_image()).save(tmp_path / "scene.png")
+    args = ["predict", str(tmp_path / "nope"), "--image", str(tmp_path / "scene.png"),
+            "--intrinsics", *INTRINSICS, "--box", "1", "1", "9", "9",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert cli.main(args) == 2
+    assert "not found" in capsys.readouterr().err

@@ -1,0 +1,222 @@
+"""Files of inference: COCO RLE, detection JSON, label masks and PLY (glissando.predict)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from glissando.errors import UserError
+from glissando.predict import (
+    _counts_to_rle_string,
+    _rle_string_to_counts,
+    masks_from_label_image,
+    read_detections,
+    rle_decode,
+    rle_encode,
+    write_ply,
+)
+
+
+def _naive_runs(mask: np.ndarray) -> list[int]:
+    """Run lengths over the column-major mask, starting with background, one pixel at a time."""
+    runs, current, length = [], False, 0
+    for value in mask.T.reshape(-1):
+        if bool(value) == current:
+            length += 1
+        else:
+            runs.append(length)
+            current, length = bool(value), 1
+    runs.append(length)
+    return runs
+
+
+def _random_mask(rng, height, width) -> np.ndarray:
+    mask = np.zeros((height, width), dtype=bool)
+    for _ in range(rng.integers(1, 5)):
+        y0, x0 = rng.integers(0, height), rng.integers(0, width)
+        mask[y0 : y0 + rng.integers(1, height + 1), x0 : x0 + rng.integers(1, width + 1)] = True
+    mask ^= rng.random((height, width)) < 0.05  # speckle: many short runs
+    return mask
+
+
+@pytest.mark.parametrize(("height", "width"), [(1, 1), (3, 5), (17, 11), (64, 80), (480, 640)])
+def test_rle_round_trips_compressed_and_uncompressed(height, width):
+    rng = np.random.default_rng(height * width)
+    for _ in range(3):
+        mask = _random_mask(rng, height, width)
+        uncompressed = rle_encode(mask, compressed=False)
+        assert uncompressed["counts"] == _naive_runs(mask)
+        assert uncompressed["size"] == [height, width]
+        compressed = rle_encode(mask, compressed=True)
+        assert isinstance(compressed["counts"], str)
+        np.testing.assert_array_equal(rle_decode(uncompressed), mask)
+        np.testing.assert_array_equal(rle_decode(compressed), mask)
+        np.testing.assert_array_equal(rle_decode(json.loads(json.dumps(compressed))), mask)
+
+
+def test_rle_string_codec_on_hand_computed_examples():
+    # Small counts are single characters '0' + count; 40 needs two 5-bit groups (8 | more, 1);
+    # from the fourth count on, differences to the count two places back are stored: 2 - 5 = -3
+    # is the group 29 (sign bit set), character '0' + 29 = 'M'.
+    assert _counts_to_rle_string([2, 3, 4]) == "234"
+    assert _counts_to_rle_string([1, 40, 2]) == "1X12"
+    assert _counts_to_rle_string([5, 5, 5, 2]) == "555M"
+    for counts in ([2, 3, 4], [1, 40, 2], [5, 5, 5, 2], [0, 1000000, 3, 999999, 1, 1]):
+        assert _rle_string_to_counts(_counts_to_rle_string(counts)) == counts
+
+
+# A 50x70 mask's compressed RLE as written by pycocotools (quoted in the README of the public
+# repository armengot/COCOtoolsFORK): a real encoder's output, not ours.
+PYCOCOTOOLS_50x70 = (
+    "0g05b08J4M2N2NA^O1`0OCO=0E090H080IO68DH;>@C>a0_O_O`0j0OWOF<:CM72I24NL43JM92FN;1ENKO72L0LO91J"
+    "0MO92INO0NO122OO0M031O000NO31OO11MO40N011MO41MO21L06OL021L06OL021L06OL021L060J040L060J040L060"
+    "J040L060J040L060J040L060J040L060KO31L060KO31L06OL021L06OL021L06OL021MO41MO21MO40N100NO310O00M"
+    "0310O00NO1220NO92IONO91KOMO72M0<1EO:2GN63KM34OLM73JF<;=1G_O_Ob0=AC`07EH=1IO71H090F0:1DO>1_O1b"
+    "0>2N2N3L6H]O"
+)
+
+
+def test_rle_decodes_a_string_written_by_pycocotools():
+    counts = _rle_string_to_counts(PYCOCOTOOLS_50x70)
+    # A wrong decoder (delta rule, sign extension, 5-bit groups) would not land on H * W exactly.
+    assert sum(counts) == 50 * 70 and min(counts) >= 0
+    assert _counts_to_rle_string(counts) == PYCOCOTOOLS_50x70  # our encoder writes the same
+    mask = rle_decode({"size": [50, 70], "counts": PYCOCOTOOLS_50x70})
+    assert mask.shape == (50, 70)
+    assert rle_encode(mask)["counts"] == PYCOCOTOOLS_50x70
+
+
+def test_rle_column_major_order():
+    mask = np.array([[0, 1], [0, 1], [1, 0]], dtype=bool)  # column 0: 0 0 1, column 1: 1 1 0
+    assert rle_encode(mask, compressed=False)["counts"] == [2, 3, 1]
+    np.testing.assert_array_equal(rle_decode({"size": [3, 2], "counts": [2, 3, 1]}), mask)
+
+
+@pytest.mark.parametrize(
+    ("rle", "message"),
+    [
+        ({"size": [2, 2], "counts": [1, 1]}, "sum to 2"),
+        ({"size": [2, 2], "counts": [1, -1, 4]}, "non-negative"),
+        ({"size": [2], "counts": [4]}, "size"),
+        ({"counts": [4]}, "COCO RLE"),
+        ({"size": [2, 2], "counts": "\x7f"}, "invalid"),
+    ],
+)
+def test_bad_rle_is_rejected(rle, message):
+    with pytest.raises(UserError, match=message):
+        rle_decode(rle)
+
+
+def test_read_detections_boxes_rle_and_mask_files(tmp_path):
+    height, width = 60, 80
+    mask_a = np.zeros((height, width), bool)
+    mask_a[10:20, 30:50] = True
+    mask_b = np.zeros((height, width), bool)
+    mask_b[40:55, 5:25] = True
+    Image.fromarray(mask_b.astype(np.uint8) * 255).save(tmp_path / "b.png")
+    detections = [
+        {"bbox": [10, 5, 20, 30], "category_id": 6, "score": 0.75},
+        {"bbox": [0, 0, 1, 1], "segmentation": rle_encode(mask_a), "category_id": 2},
+        {"segmentation": rle_encode(mask_a, compressed=False), "category": "can"},
+        {"segmentation": "b.png"},
+    ]
+    path = tmp_path / "dets.json"
+    path.write_text(json.dumps(detections))
+    out = read_detections(path, (height, width))
+    # COCO bbox corner (x, y) = pixel edge at x - 0.5 in the library's convention.
+    np.testing.assert_allclose(out[0].box, [9.5, 4.5, 29.5, 34.5])
+    assert out[0].category_id == 6 and out[0].score == 0.75 and out[0].mask is None
+    np.testing.assert_allclose(out[1].box, [29.5, 9.5, 49.5, 19.5])  # the mask wins over bbox
+    np.testing.assert_array_equal(out[1].mask, mask_a)
+    assert out[2].category == "can" and out[2].category_id is None
+    np.testing.assert_allclose(out[3].box, [4.5, 39.5, 24.5, 54.5])
+    wrapped = tmp_path / "wrapped.json"
+    wrapped.write_text(json.dumps({"detections": detections[:1]}))
+    assert len(read_detections(wrapped, (height, width))) == 1
+
+
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        ({"category_id": 1}, "needs a 'bbox' or a 'segmentation'"),
+        ({"bbox": [70, 10, 30, 10]}, "not inside"),
+        ({"bbox": [10, 10, 0, 10]}, "positive area"),
+        ({"bbox": "oops"}, r"\[x, y, w, h\]"),
+        ({"segmentation": [[1, 2, 3, 4, 5, 6]]}, "polygons"),
+        ({"segmentation": {"size": [10, 10], "counts": [100]}}, "does not match the image size"),
+        ({"segmentation": {"size": [60, 80], "counts": [4800]}}, "empty"),
+        ({"bbox": [1, 1, 5, 5], "category_id": "mug"}, "category_id"),
+    ],
+)
+def test_bad_detections_name_the_file_and_entry(tmp_path, entry, message):
+    path = tmp_path / "dets.json"
+    path.write_text(json.dumps([{"bbox": [1, 1, 5, 5]}, entry]))
+    with pytest.raises(UserError, match=rf"dets\.json: detection 1.*{message}"):
+        read_detections(path, (60, 80))
+
+
+def test_unreadable_detection_files(tmp_path):
+    path = tmp_path / "dets.json"
+    path.write_text("{not json")
+    with pytest.raises(UserError, match=r"dets\.json.*JSON"):
+        read_detections(path, (60, 80))
+    path.write_text('{"a": 1}')
+    with pytest.raises(UserError, match="list of detections"):
+        read_detections(path, (60, 80))
+    with pytest.raises(UserError, match="not found"):
+        read_detections(tmp_path / "missing.json", (60, 80))
+
+
+def test_label_masks_split_into_objects(tmp_path):
+    labels = np.zeros((30, 40), np.uint8)
+    labels[2:5, 3:9] = 7
+    labels[10:20, 10:12] = 3
+    Image.fromarray(labels).save(tmp_path / "m.png")
+    masks = masks_from_label_image(tmp_path / "m.png", (30, 40))
+    assert len(masks) == 2
+    np.testing.assert_array_equal(masks[0], labels == 3)
+    np.testing.assert_array_equal(masks[1], labels == 7)
+    Image.fromarray((labels > 0).astype(np.uint8) * 255).save(tmp_path / "binary.png")
+    assert len(masks_from_label_image(tmp_path / "binary.png", (30, 40))) == 1
+    with pytest.raises(UserError, match="does not match"):
+        masks_from_label_image(tmp_path / "m.png", (31, 40))
+    Image.fromarray(np.zeros((30, 40), np.uint8)).save(tmp_path / "empty.png")
+    with pytest.raises(UserError, match=r"empty\.png.*empty"):
+        masks_from_label_image(tmp_path / "empty.png", (30, 40))
+
+
+def _read_ply(path):
+    """An independent reader for the two PLY layouts written (header + ascii or binary body)."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    count = int(next(line for line in header if line.startswith("element vertex")).split()[-1])
+    names = [line.split()[-1] for line in header if line.startswith("property")]
+    if "format ascii 1.0" in header:
+        rows = np.loadtxt(data[end:].decode("ascii").splitlines(), ndmin=2)
+        return rows[:, :3].astype(np.float32), (rows[:, 3:6] if len(names) > 3 else None)
+    dtype = [(n, "<f4") for n in names[:3]] + [(n, "u1") for n in names[3:]]
+    records = np.frombuffer(data[end:], dtype=dtype, count=count)
+    xyz = np.stack([records["x"], records["y"], records["z"]], axis=1)
+    rgb = np.stack([records[n] for n in names[3:]], axis=1) if len(names) > 3 else None
+    return xyz, rgb
+
+
+@pytest.mark.parametrize("binary", [False, True])
+@pytest.mark.parametrize("with_colors", [False, True])
+def test_ply_round_trip(tmp_path, binary, with_colors):
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(257, 3)).astype(np.float32)
+    colors = rng.integers(0, 256, size=(257, 3), dtype=np.uint8) if with_colors else None
+    path = write_ply(tmp_path / "cloud.ply", points, colors, binary=binary)
+    xyz, rgb = _read_ply(path)
+    np.testing.assert_array_equal(xyz, points)  # 9 significant digits round-trip float32
+    if with_colors:
+        np.testing.assert_array_equal(rgb, colors)
+    import trimesh
+
+    cloud = trimesh.load(path)  # a third-party reader agrees
+    np.testing.assert_allclose(np.asarray(cloud.vertices), points, rtol=1e-6)
