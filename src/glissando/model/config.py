@@ -1,0 +1,348 @@
+"""`GlissandoConfig`: every architectural choice of Glissando-Net, one JSON-serialisable dataclass.
+
+Presets:
+
+- `GlissandoConfig.paper()`: the paper's network (128x128 crops, 2048 points, latent 256, five U-Net
+  groups, five set-abstraction layers, FC decoder 256-512-1024-2048-4096, two 5-layer pose MLPs),
+  about 67 million parameters (see docs/model.md for the per-module breakdown).
+- `GlissandoConfig.pix3d()`: the paper's Pix3D variant (256x192 crops as (H, W) = (192, 256),
+  10,000 points).
+- `GlissandoConfig.demo()`: narrow channels, 64x64 crops, 512 points, for training on a 2-core CPU.
+- `GlissandoConfig.tiny()`: a few hundred thousand parameters, for unit tests.
+
+Ablation switches (docs/model.md has the full list): `latent_dim`, `pose_head`
+(``"decoder"`` | ``"image"`` | ``"none"`` | ``"joint"``), `encoder_transform` (False = DisEn),
+`decoder_transform` (False = DisDe), `point_encoder` (False = Glissando-Net*), `scale_head`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from glissando.errors import UserError
+
+POSE_HEAD_MODES = ("decoder", "image", "none", "joint")
+
+# Number of U-Net encoder (and decoder) groups. Fixed by the architecture: the feature transforms
+# take Feature 1-4 from decoder groups 2-5 and pair them with SA levels 1-4.
+UNET_GROUPS = 5
+NUM_FEATURES = 4
+
+
+def _tuple(value: Any) -> Any:
+    """Lists (from JSON) to tuples, recursively, so configs compare equal after a round trip."""
+    if isinstance(value, list | tuple):
+        return tuple(_tuple(v) for v in value)
+    return value
+
+
+@dataclass(frozen=True)
+class GlissandoConfig:
+    """Glissando-Net architecture. Lengths and units are given per field; see docs/model.md.
+
+    Images are (3, H, W) float32 in [0, 1] with ``(H, W) = image_size``; both must be divisible by
+    32 (five stride-2 groups). Points are canonical (NOCS frame, in [-0.5, 0.5]^3).
+    """
+
+    # --- input / output --------------------------------------------------------------------------
+    image_size: tuple[int, int] = (128, 128)  # (H, W) of the crop, pixels
+    num_points: int = 2048  # N, points of the predicted canonical cloud
+    image_mean: tuple[float, float, float] = (
+        0.485,
+        0.456,
+        0.406,
+    )  # per-channel, applied in forward
+    image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+    # --- RGB U-Net ------------------------------------------------------------------------------
+    # Stem width; encoder group i (1..5) has unet_base_channels * 2**i output channels.
+    unet_base_channels: int = 16
+
+    # --- point-cloud VAE encoder (PointNet++, training only) -----------------------------------
+    latent_dim: int = 256
+    point_encoder: bool = True  # False: Glissando-Net* (z = 0 always, no encoder parameters)
+    sa_npoints: tuple[int, ...] = (1024, 512, 256, 64, 16)  # centres per SA level (FPS)
+    sa_radii: tuple[float, ...] = (0.05, 0.1, 0.2, 0.35, 0.6)  # ball radii, canonical units
+    sa_nsamples: tuple[int, ...] = (32, 32, 32, 32, 16)  # neighbours per centre
+    sa_mlps: tuple[tuple[int, ...], ...] = (
+        (32, 32, 64),
+        (64, 64, 128),
+        (128, 128, 256),
+        (256, 256, 512),
+        (512, 512, 1024),
+    )  # shared-MLP widths per SA level
+
+    # --- feature transform module ----------------------------------------------------------------
+    encoder_transform: bool = True  # False: DisEn (no RoI features into the SA levels)
+    decoder_transform: bool = True  # False: DisDe (no Feature 1-4 vectors into the FC decoder)
+    # RoI box side per SA level 1-4, in crop pixels; None = the feature stride of that level.
+    roi_box_size: tuple[float, ...] | None = None
+    roi_sampling_ratio: int = 1  # bilinear samples per box side (1 = the box centre)
+    transform_channels: int = 64  # conv output channels of each decoder-side transform
+    transform_pool: int = 4  # adaptive average pool to (p, p) before the FC layer
+    transform_dims: tuple[int, ...] = (768, 768, 768, 768)  # vector length from Feature 1..4
+
+    # --- point decoder ---------------------------------------------------------------------------
+    decoder_fc: tuple[int, ...] = (256, 512, 1024, 2048, 4096)
+
+    # --- pose / scale heads ----------------------------------------------------------------------
+    pose_head: str = "decoder"  # "decoder" | "image" | "none" | "joint"
+    pose_hidden: tuple[int, ...] = (1024, 512, 256, 128)  # 4 hidden + 1 output = 5 FC layers
+    image_pose_pool: int = 4  # pose_head="image": bottleneck pooled to (p, p) and flattened
+    scale_head: bool = True  # False: scale = default_scale (metres) for every input
+    scale_hidden: tuple[int, ...] = (256, 64)
+    default_scale: float = 0.2  # metres; the scale when scale_head is False
+    # Initial biases so training starts sane: object diagonal (m) and the crop-invariant depth
+    # z * S / f (metres), roughly the metric width of the crop at the object: ~object size *
+    # crop margin (0.25 m: a 0.2 m object in a crop 1.25x its size; NOCS camera: depth ~0.6 m).
+    init_scale: float = 0.2
+    init_depth_ratio: float = 0.25
+
+    # --- normalisation ---------------------------------------------------------------------------
+    gn_max_groups: int = 32  # GroupNorm groups = largest divisor of C <= min(this, C // min_ch)
+    gn_min_group_channels: int = 4
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "image_size", _as_hw(self.image_size))
+        for name in (
+            "image_mean",
+            "image_std",
+            "sa_npoints",
+            "sa_radii",
+            "sa_nsamples",
+            "sa_mlps",
+            "roi_box_size",
+            "transform_dims",
+            "decoder_fc",
+            "pose_hidden",
+            "scale_hidden",
+        ):
+            object.__setattr__(self, name, _tuple(getattr(self, name)))
+        self.validate()
+
+    # ------------------------------------------------------------------------------------------
+    def validate(self) -> None:
+        """Raise `UserError` naming the field when the configuration is inconsistent."""
+        h, w = self.image_size
+        if h <= 0 or w <= 0 or h % 32 or w % 32:
+            raise UserError(
+                f"GlissandoConfig.image_size must be positive multiples of 32 (five stride-2 "
+                f"groups), got (H, W) = {self.image_size}"
+            )
+        _check_positive("num_points", self.num_points)
+        _check_positive("latent_dim", self.latent_dim)
+        _check_positive("unet_base_channels", self.unet_base_channels)
+        if len(self.image_mean) != 3 or len(self.image_std) != 3:
+            raise UserError("GlissandoConfig.image_mean and image_std must have 3 values (RGB)")
+        if any(s <= 0 for s in self.image_std):
+            raise UserError(f"GlissandoConfig.image_std must be positive, got {self.image_std}")
+        levels = len(self.sa_npoints)
+        if levels != UNET_GROUPS:
+            raise UserError(
+                f"GlissandoConfig.sa_npoints must have {UNET_GROUPS} levels, got {levels}"
+            )
+        for name in ("sa_radii", "sa_nsamples", "sa_mlps"):
+            if len(getattr(self, name)) != levels:
+                raise UserError(
+                    f"GlissandoConfig.{name} must have one entry per SA level ({levels}), "
+                    f"got {len(getattr(self, name))}"
+                )
+        previous = self.num_points
+        for i, n in enumerate(self.sa_npoints):
+            if not 0 < n <= previous:
+                raise UserError(
+                    f"GlissandoConfig.sa_npoints[{i}] = {n} must be in 1..{previous} "
+                    f"(the points of the level below; level 0 is num_points)"
+                )
+            previous = n
+        if any(r <= 0 for r in self.sa_radii):
+            raise UserError(f"GlissandoConfig.sa_radii must be positive, got {self.sa_radii}")
+        if any(k <= 0 for k in self.sa_nsamples):
+            raise UserError(f"GlissandoConfig.sa_nsamples must be positive, got {self.sa_nsamples}")
+        if any(len(m) == 0 or any(c <= 0 for c in m) for m in self.sa_mlps):
+            raise UserError("GlissandoConfig.sa_mlps entries must be non-empty positive widths")
+        if self.roi_box_size is not None and (
+            len(self.roi_box_size) != NUM_FEATURES or any(b < 0 for b in self.roi_box_size)
+        ):
+            raise UserError(
+                f"GlissandoConfig.roi_box_size must be None or {NUM_FEATURES} non-negative "
+                f"sizes (crop pixels), got {self.roi_box_size}"
+            )
+        _check_positive("roi_sampling_ratio", self.roi_sampling_ratio)
+        _check_positive("transform_channels", self.transform_channels)
+        _check_positive("transform_pool", self.transform_pool)
+        if len(self.transform_dims) != NUM_FEATURES or any(d <= 0 for d in self.transform_dims):
+            raise UserError(
+                f"GlissandoConfig.transform_dims must be {NUM_FEATURES} positive lengths, "
+                f"got {self.transform_dims}"
+            )
+        if len(self.decoder_fc) != NUM_FEATURES + 1 or any(d <= 0 for d in self.decoder_fc):
+            raise UserError(
+                f"GlissandoConfig.decoder_fc must be {NUM_FEATURES + 1} positive widths, "
+                f"got {self.decoder_fc}"
+            )
+        if self.pose_head not in POSE_HEAD_MODES:
+            raise UserError(
+                f"GlissandoConfig.pose_head must be one of {POSE_HEAD_MODES}, "
+                f"got {self.pose_head!r}"
+            )
+        if len(self.pose_hidden) == 0 or any(d <= 0 for d in self.pose_hidden):
+            raise UserError("GlissandoConfig.pose_hidden must be non-empty positive widths")
+        if any(d <= 0 for d in self.scale_hidden):
+            raise UserError("GlissandoConfig.scale_hidden must be positive widths")
+        _check_positive("image_pose_pool", self.image_pose_pool)
+        for name in ("default_scale", "init_scale", "init_depth_ratio"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise UserError(f"GlissandoConfig.{name} must be a positive number, got {value}")
+        _check_positive("gn_max_groups", self.gn_max_groups)
+        _check_positive("gn_min_group_channels", self.gn_min_group_channels)
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def feature_strides(self) -> tuple[int, ...]:
+        """Strides (crop pixels per feature cell) of Feature 1..4: decoder groups 2..5."""
+        return (8, 4, 2, 1)
+
+    def feature_channels(self) -> tuple[int, ...]:
+        """Channels of Feature 1..4 (decoder groups 2..5)."""
+        c = self.unet_base_channels
+        return (8 * c, 4 * c, 2 * c, c)
+
+    def roi_box_sizes(self) -> tuple[float, ...]:
+        """RoI box side (crop pixels) used at Feature 1..4."""
+        if self.roi_box_size is None:
+            return tuple(float(s) for s in self.feature_strides)
+        return tuple(float(b) for b in self.roi_box_size)
+
+    def hierarchy_spec(self) -> dict:
+        """Keyword arguments of `glissando.ops.build_point_hierarchy` (loaders compute the same)."""
+        return {
+            "npoints": list(self.sa_npoints),
+            "radii": list(self.sa_radii),
+            "nsamples": list(self.sa_nsamples),
+        }
+
+    def replace(self, **changes: Any) -> GlissandoConfig:
+        """A copy with some fields changed (validated)."""
+        unknown = set(changes) - set(_field_names())
+        if unknown:
+            raise UserError(f"GlissandoConfig has no field(s) {sorted(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+    # --- serialisation ---------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """Plain Python types only (lists, not tuples), JSON-ready."""
+        out = {}
+        for name in _field_names():
+            out[name] = _to_plain(getattr(self, name))
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> GlissandoConfig:
+        """Inverse of `to_dict`. Unknown keys raise `UserError` naming them; missing keys take
+        their defaults."""
+        if not isinstance(data, dict):
+            raise UserError(f"GlissandoConfig.from_dict expects a dict, got {type(data).__name__}")
+        known = set(_field_names())
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise UserError(
+                f"unknown GlissandoConfig key(s) {unknown}; known keys: {sorted(known)}"
+            )
+        return cls(**{k: _tuple(v) for k, v in data.items()})
+
+    def to_json(self, indent: int | None = 2) -> str:
+        return json.dumps(self.to_dict(), indent=indent)
+
+    @classmethod
+    def from_json(cls, text: str) -> GlissandoConfig:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise UserError(f"GlissandoConfig JSON is not valid JSON: {exc}") from exc
+        return cls.from_dict(data)
+
+    # --- presets ---------------------------------------------------------------------------------
+    @classmethod
+    def paper(cls) -> GlissandoConfig:
+        """The paper's NOCS network (the defaults): ~67 M parameters."""
+        return cls()
+
+    @classmethod
+    def pix3d(cls) -> GlissandoConfig:
+        """The paper's Pix3D variant: 256x192 (W x H) crops and 10,000 points."""
+        return cls(image_size=(192, 256), num_points=10_000)
+
+    @classmethod
+    def demo(cls) -> GlissandoConfig:
+        """Narrow network for a 2-core CPU: 64x64 crops, 512 points, latent 64."""
+        return cls(
+            image_size=(64, 64),
+            num_points=512,
+            unet_base_channels=8,
+            latent_dim=64,
+            sa_npoints=(256, 128, 64, 32, 8),
+            sa_radii=(0.1, 0.15, 0.25, 0.4, 0.7),
+            sa_nsamples=(16, 16, 16, 16, 8),
+            sa_mlps=((16, 32), (32, 64), (64, 128), (128, 128), (128, 256)),
+            transform_channels=16,
+            transform_pool=2,
+            transform_dims=(64, 64, 64, 64),
+            decoder_fc=(64, 128, 256, 256, 512),
+            pose_hidden=(256, 128, 64, 32),
+            scale_hidden=(64, 32),
+        )
+
+    @classmethod
+    def tiny(cls) -> GlissandoConfig:
+        """For unit tests: 32x32 crops, 64 points, a few hundred thousand parameters at most."""
+        return cls(
+            image_size=(32, 32),
+            num_points=64,
+            unet_base_channels=3,
+            latent_dim=16,
+            sa_npoints=(32, 16, 8, 4, 2),
+            sa_radii=(0.2, 0.3, 0.4, 0.6, 0.9),
+            sa_nsamples=(8, 8, 4, 4, 2),
+            sa_mlps=((8, 16), (16, 16), (16, 32), (32, 32), (32, 64)),
+            transform_channels=8,
+            transform_pool=2,
+            transform_dims=(16, 16, 16, 16),
+            decoder_fc=(32, 64, 64, 128, 128),
+            pose_hidden=(64, 32, 32, 16),
+            scale_hidden=(32, 16),
+            gn_min_group_channels=2,
+        )
+
+
+def _field_names() -> list[str]:
+    return [f.name for f in dataclasses.fields(GlissandoConfig)]
+
+
+def _to_plain(value: Any) -> Any:
+    if isinstance(value, tuple | list):
+        return [_to_plain(v) for v in value]
+    return value
+
+
+def _as_hw(size: Any) -> tuple[int, int]:
+    if isinstance(size, int) and not isinstance(size, bool):
+        return (size, size)
+    size = _tuple(size)
+    if (
+        not isinstance(size, tuple)
+        or len(size) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in size)
+    ):
+        raise UserError(f"GlissandoConfig.image_size must be an int or (H, W) ints, got {size!r}")
+    return size
+
+
+def _check_positive(name: str, value: Any) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+        raise UserError(f"GlissandoConfig.{name} must be a positive integer, got {value!r}")

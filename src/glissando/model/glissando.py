@@ -1,0 +1,425 @@
+"""`GlissandoNet`: the whole network (paper section 3, DESIGN 2) and its output structure.
+
+Data flow (``B`` crops of ``H x W``; ``c = unet_base_channels``):
+
+1. image ``(B, 3, H, W)`` in [0, 1] -> ``(image - mean) / std`` (buffers of the model) -> U-Net ->
+   bottleneck and Feature 1..4.
+2. Training (points and pose given, `point_encoder` on): PointNet++ over the canonical cloud with
+   the point hierarchy (from ``hierarchy`` or computed in torch), with RoI features from Feature
+   4..1 at the projections of SA levels 1..4 (unless DisEn) -> ``mu, logvar``;
+   ``z = mu + sigma * eps`` in training mode, ``z = mu`` in eval mode.
+   Inference (no points), or Glissando-Net*: ``z = 0``, the encoder never runs.
+3. Decoder side (unless DisDe): Feature j -> vector; point decoder FC layers -> ``N x 3`` points and
+   the 4096-d decoder output.
+4. Pose heads on the decoder output (``pose_head="decoder"``, default), on the pooled bottleneck
+   (``"image"``), as one joint MLP (``"joint"``) or absent (``"none"``: identity rotation and the
+   translation of the initial bias, placeholders); scale head (or ``default_scale``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from glissando.model.config import GlissandoConfig
+from glissando.model.decoder import PointDecoder
+from glissando.model.heads import (
+    PoseHeads,
+    ScaleHead,
+    decode_translation,
+    normalize_quaternion,
+)
+from glissando.model.pointnet2 import PointCloudEncoder
+from glissando.model.transform import (
+    DECODER_LAYER_TO_FEATURE,
+    ENCODER_LEVEL_TO_FEATURE,
+    FeatureToVector,
+    project_canonical_points,
+    sample_features_at_points,
+)
+from glissando.model.unet import NormLayer, UNet, group_norm_factory, init_weights
+
+
+class GlissandoOutput(NamedTuple):
+    """Predictions for ``B`` crops.
+
+    - ``points (B, N, 3)``: canonical cloud (NOCS frame, ~[-0.5, 0.5]^3);
+    - ``quaternion (B, 4)``: unit, ``xyzw``, ``w >= 0``; ``rotation (B, 3, 3)`` the same rotation;
+    - ``translation (B, 3)``: object centre in the camera frame, metres;
+    - ``scale (B,)``: bbox diagonal, metres; so ``x_cam = scale * rotation @ x_can + translation``;
+    - ``mu, logvar (B, latent_dim)``: the VAE posterior when the encoder ran, else None.
+    """
+
+    points: torch.Tensor
+    quaternion: torch.Tensor
+    rotation: torch.Tensor
+    translation: torch.Tensor
+    scale: torch.Tensor
+    mu: torch.Tensor | None
+    logvar: torch.Tensor | None
+
+
+class GlissandoNet(nn.Module):
+    """Glissando-Net. ``norm_layer(channels) -> nn.Module`` overrides the GroupNorm default."""
+
+    def __init__(self, config: GlissandoConfig, norm_layer: NormLayer | None = None):
+        super().__init__()
+        if not isinstance(config, GlissandoConfig):
+            raise TypeError(f"GlissandoNet expects a GlissandoConfig, got {type(config).__name__}")
+        self.config = config
+        norm_layer = norm_layer or group_norm_factory(
+            config.gn_max_groups, config.gn_min_group_channels
+        )
+        self.register_buffer(
+            "image_mean", torch.tensor(config.image_mean, dtype=torch.float32).view(1, 3, 1, 1)
+        )
+        self.register_buffer(
+            "image_std", torch.tensor(config.image_std, dtype=torch.float32).view(1, 3, 1, 1)
+        )
+        self.unet = UNet(config.unet_base_channels, norm_layer)
+        feature_channels = config.feature_channels()
+
+        # Decoder-side transform: one module per Feature 1..4.
+        self.decoder_transforms: nn.ModuleList | None = None
+        decoder_extra = [0] * 4
+        if config.decoder_transform:
+            self.decoder_transforms = nn.ModuleList(
+                FeatureToVector(
+                    feature_channels[j],
+                    config.transform_channels,
+                    config.transform_pool,
+                    config.transform_dims[j],
+                    norm_layer,
+                )
+                for j in range(4)
+            )
+            for layer, j in DECODER_LAYER_TO_FEATURE.items():
+                decoder_extra[layer - 1] = config.transform_dims[j]
+        self.point_decoder = PointDecoder(
+            config.latent_dim, config.decoder_fc, decoder_extra, config.num_points, norm_layer
+        )
+
+        self.point_encoder: PointCloudEncoder | None = None
+        if config.point_encoder:
+            extra = [0] * len(config.sa_npoints)
+            if config.encoder_transform:
+                for level, j in ENCODER_LEVEL_TO_FEATURE.items():
+                    extra[level] = feature_channels[j]
+            self.point_encoder = PointCloudEncoder(
+                config.latent_dim, config.sa_mlps, config.sa_radii, extra, norm_layer
+            )
+
+        if config.pose_head == "image":
+            pose_in = self.unet.bottleneck_channels * config.image_pose_pool**2
+            self.image_pose_pool = nn.AdaptiveAvgPool2d(config.image_pose_pool)
+        else:
+            pose_in = self.point_decoder.out_features
+            self.image_pose_pool = None
+        self.pose_heads: PoseHeads | None = None
+        if config.pose_head != "none":
+            self.pose_heads = PoseHeads(
+                pose_in,
+                config.pose_hidden,
+                joint=config.pose_head == "joint",
+                init_depth_ratio=config.init_depth_ratio,
+                norm_layer=norm_layer,
+            )
+        self.scale_head: ScaleHead | None = None
+        if config.scale_head:
+            self.scale_head = ScaleHead(pose_in, config.scale_hidden, config.init_scale, norm_layer)
+        self.reset_parameters()
+
+    # ------------------------------------------------------------------------------------------
+    def reset_parameters(self) -> None:
+        """The documented initialisation (`glissando.model.unet.init_weights`, output layers)."""
+        init_weights(self)
+        self.point_decoder.reset_output_layer()
+        if self.point_encoder is not None:
+            self.point_encoder.reset_output_layers()
+        if self.pose_heads is not None:
+            self.pose_heads.reset_output_layers()
+        if self.scale_head is not None:
+            self.scale_head.reset_output_layers()
+
+    # ------------------------------------------------------------------------------------------
+    def _check_inputs(self, image: torch.Tensor, K_crop: torch.Tensor) -> None:
+        h, w = self.config.image_size
+        if image.dim() != 4 or image.shape[1] != 3 or tuple(image.shape[2:]) != (h, w):
+            raise ValueError(
+                f"GlissandoNet: image must be (B, 3, {h}, {w}) (config.image_size = (H, W)), "
+                f"got {tuple(image.shape)}"
+            )
+        if not image.is_floating_point():
+            raise ValueError(f"GlissandoNet: image must be float in [0, 1], got {image.dtype}")
+        if K_crop.shape != (image.shape[0], 3, 3):
+            raise ValueError(
+                f"GlissandoNet: K_crop must be (B, 3, 3) = ({image.shape[0]}, 3, 3), "
+                f"got {tuple(K_crop.shape)}"
+            )
+
+    def _check_training_inputs(self, b, points, rotation, translation, scale) -> None:
+        if points.dim() != 3 or points.shape[0] != b or points.shape[2] != 3:
+            raise ValueError(f"GlissandoNet: points must be (B, N, 3), got {tuple(points.shape)}")
+        if self.config.encoder_transform:
+            missing = [
+                name
+                for name, v in (
+                    ("rotation", rotation),
+                    ("translation", translation),
+                    ("scale", scale),
+                )
+                if v is None
+            ]
+            if missing:
+                raise ValueError(
+                    f"GlissandoNet: with points, the encoder-side transform needs the "
+                    f"ground-truth pose; missing {missing}"
+                )
+            if rotation.shape != (b, 3, 3):
+                raise ValueError(
+                    f"GlissandoNet: rotation must be (B, 3, 3), got {tuple(rotation.shape)}"
+                )
+            if translation.shape != (b, 3):
+                raise ValueError(
+                    f"GlissandoNet: translation must be (B, 3) metres, "
+                    f"got {tuple(translation.shape)}"
+                )
+            if scale.shape != (b,):
+                raise ValueError(
+                    f"GlissandoNet: scale must be (B,) metres, got {tuple(scale.shape)}"
+                )
+
+    def _hierarchy(self, points: torch.Tensor, hierarchy: dict | None) -> dict:
+        spec = self.config.hierarchy_spec()
+        if hierarchy is None:
+            from glissando.ops import build_point_hierarchy
+
+            with torch.no_grad():
+                hierarchy = build_point_hierarchy(points.detach(), **spec)
+        levels = len(spec["npoints"])
+        if not isinstance(hierarchy, dict) or any(
+            not isinstance(hierarchy.get(key), list | tuple) or len(hierarchy[key]) != levels
+            for key in ("fps", "group")
+        ):
+            raise ValueError(
+                f"GlissandoNet: hierarchy must be a dict with lists 'fps' and 'group' of "
+                f"{levels} levels each (glissando.ops.build_point_hierarchy format)"
+            )
+        out = {"fps": [], "group": []}
+        b = points.shape[0]
+        previous = points.shape[1]
+        for i, (n, k) in enumerate(zip(spec["npoints"], spec["nsamples"])):
+            fps = torch.as_tensor(hierarchy["fps"][i], device=points.device).long()
+            group = torch.as_tensor(hierarchy["group"][i], device=points.device).long()
+            if fps.shape != (b, n) or group.shape != (b, n, k):
+                raise ValueError(
+                    f"GlissandoNet: hierarchy level {i} must have fps (B, {n}) and group "
+                    f"(B, {n}, {k}) for B = {b} (config.hierarchy_spec()), got "
+                    f"{tuple(fps.shape)} and {tuple(group.shape)}"
+                )
+            if fps.numel() and (int(fps.min()) < 0 or int(fps.max()) >= previous):
+                raise ValueError(
+                    f"GlissandoNet: hierarchy fps[{i}] indexes outside 0..{previous - 1}"
+                )
+            if group.numel() and (int(group.min()) < 0 or int(group.max()) >= previous):
+                raise ValueError(
+                    f"GlissandoNet: hierarchy group[{i}] indexes outside 0..{previous - 1}"
+                )
+            out["fps"].append(fps)
+            out["group"].append(group)
+            previous = n
+        return out
+
+    def encoder_side_features(
+        self,
+        features: tuple[torch.Tensor, ...],
+        level: int,
+        centres: torch.Tensor,
+        rotation: torch.Tensor,
+        translation: torch.Tensor,
+        scale: torch.Tensor,
+        K_crop: torch.Tensor,
+    ) -> torch.Tensor:
+        """RoI features ``(B, n, C_j)`` of Feature j (paired with SA ``level``) at the projections
+        of canonical ``centres (B, n, 3)`` under the ground-truth pose."""
+        j = ENCODER_LEVEL_TO_FEATURE[level]
+        uv = project_canonical_points(centres, rotation, translation, scale, K_crop)
+        return sample_features_at_points(
+            features[j],
+            uv,
+            image_width=self.config.image_size[1],
+            box_size=self.config.roi_box_sizes()[j],
+            sampling_ratio=self.config.roi_sampling_ratio,
+        )
+
+    # ------------------------------------------------------------------------------------------
+    def forward(
+        self,
+        image: torch.Tensor,
+        K_crop: torch.Tensor,
+        points: torch.Tensor | None = None,
+        rotation: torch.Tensor | None = None,
+        translation: torch.Tensor | None = None,
+        scale: torch.Tensor | None = None,
+        hierarchy: dict | None = None,
+    ) -> GlissandoOutput:
+        """``image (B, 3, H, W)`` float in [0, 1], ``K_crop (B, 3, 3)`` (crop pixels); training
+        adds canonical ``points (B, N_gt, 3)`` and the pose ``rotation (B, 3, 3)``,
+        ``translation (B, 3)`` m, ``scale (B,)`` m, and optionally ``hierarchy`` (the format of
+        `glissando.ops.build_point_hierarchy` with `GlissandoConfig.hierarchy_spec`).
+
+        Without points (or with `point_encoder` off) ``z = 0`` and the encoder never runs; the
+        pose inputs are then ignored."""
+        self._check_inputs(image, K_crop)
+        cfg = self.config
+        b = image.shape[0]
+        K_crop = K_crop.to(image.dtype)
+        unet = self.unet((image - self.image_mean) / self.image_std)
+
+        mu = logvar = None
+        # getattr: the encoder may have been deleted (`del model.point_encoder`) after training.
+        encoder = getattr(self, "point_encoder", None)
+        if points is not None and encoder is not None:
+            self._check_training_inputs(b, points, rotation, translation, scale)
+            levels = self._hierarchy(points, hierarchy)
+            extra_features = None
+            if cfg.encoder_transform:
+                pose = (
+                    rotation.to(image.dtype),
+                    translation.to(image.dtype),
+                    scale.to(image.dtype),
+                )
+
+                def extra_features(level: int, centres: torch.Tensor) -> torch.Tensor:
+                    return self.encoder_side_features(unet.features, level, centres, *pose, K_crop)
+
+            mu, logvar = encoder(points.to(image.dtype), levels, extra_features)
+            if self.training:
+                z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+            else:
+                z = mu
+        else:
+            z = image.new_zeros(b, cfg.latent_dim)
+
+        extras: list[torch.Tensor | None] = [None] * 4
+        if self.decoder_transforms is not None:
+            for layer, j in DECODER_LAYER_TO_FEATURE.items():
+                extras[layer - 1] = self.decoder_transforms[j](unet.features[j])
+        points_pred, hidden = self.point_decoder(z, extras)
+
+        if self.image_pose_pool is not None:
+            pose_features = torch.flatten(self.image_pose_pool(unet.bottleneck), 1)
+        else:
+            pose_features = hidden
+        if self.pose_heads is not None:
+            raw_q, t_params = self.pose_heads(pose_features)
+        else:
+            # Placeholders (no pose is predicted): identity rotation, crop centre at the initial
+            # depth ratio, so downstream code sees finite values.
+            raw_q = image.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(b, 4)
+            t_params = image.new_tensor([0.0, 0.0, math.log(cfg.init_depth_ratio)])
+            t_params = t_params.expand(b, 3)
+        quaternion = normalize_quaternion(raw_q)
+        from glissando.geometry import quaternion_to_matrix
+
+        rotation_pred = quaternion_to_matrix(quaternion)
+        translation_pred = decode_translation(t_params, K_crop, cfg.image_size)
+        if self.scale_head is not None:
+            scale_pred = torch.exp(self.scale_head(pose_features))
+        else:
+            scale_pred = image.new_full((b,), cfg.default_scale)
+        return GlissandoOutput(
+            points=points_pred,
+            quaternion=quaternion,
+            rotation=rotation_pred,
+            translation=translation_pred,
+            scale=scale_pred,
+            mu=mu,
+            logvar=logvar,
+        )
+
+    # ------------------------------------------------------------------------------------------
+    def without_encoder(self) -> GlissandoNet:
+        """A deep copy with the point encoder deleted (inference needs none of it)."""
+        model = copy.deepcopy(self)
+        model.point_encoder = None
+        return model
+
+
+def parameter_breakdown(model: nn.Module, depth: int = 2) -> dict[str, int]:
+    """Trainable parameter counts per submodule, ``depth`` levels deep (dotted names), in module
+    order, plus ``"total"``. Works on meta-device models (counts only shapes)."""
+    counts: dict[str, int] = {}
+
+    def visit(module: nn.Module, prefix: str, level: int) -> None:
+        for name, child in module.named_children():
+            full = f"{prefix}{name}"
+            n = sum(p.numel() for p in child.parameters())
+            if n == 0:
+                continue
+            counts[full] = n
+            if level < depth:
+                visit(child, full + ".", level + 1)
+
+    visit(model, "", 1)
+    counts["total"] = sum(p.numel() for p in model.parameters())
+    return counts
+
+
+def format_parameter_breakdown(breakdown: dict[str, int]) -> str:
+    """A Markdown table of `parameter_breakdown` (millions, with share of the total)."""
+    total = breakdown["total"]
+    lines = ["| module | parameters | share |", "|---|---:|---:|"]
+    for name, n in breakdown.items():
+        indent = "&nbsp;&nbsp;" * name.count(".")
+        label = "**total**" if name == "total" else f"{indent}`{name}`"
+        lines.append(f"| {label} | {n:,} | {100.0 * n / total:.1f}% |")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# fast inference
+
+
+class FastGlissandoNet(nn.Module):
+    """Inference-only wrapper made by `fast_inference`: ``forward(image, K_crop)`` under
+    `torch.inference_mode`, same `GlissandoOutput` as the model (to 1e-5)."""
+
+    def __init__(self, model: GlissandoNet, channels_last: bool):
+        super().__init__()
+        self.model = model
+        self.channels_last = channels_last
+
+    @property
+    def config(self) -> GlissandoConfig:
+        return self.model.config
+
+    @property
+    def point_encoder(self) -> None:
+        return None
+
+    def forward(self, image: torch.Tensor, K_crop: torch.Tensor) -> GlissandoOutput:
+        with torch.inference_mode():
+            if self.channels_last:
+                image = image.contiguous(memory_format=torch.channels_last)
+            return self.model(image, K_crop)
+
+
+def fast_inference(model: GlissandoNet, channels_last: bool = True) -> FastGlissandoNet:
+    """An inference-only copy of ``model`` (the model itself is not changed): the point encoder is
+    dropped, parameters are frozen, conv weights and activations use ``channels_last`` (oneDNN's
+    preferred layout on CPU), and ``forward`` runs under `torch.inference_mode` (no autograd
+    bookkeeping). Outputs equal the model's eval-mode outputs to 1e-5 (tested).
+
+    `torch.compile` was measured and is not used: on this CPU build it compiles (~80 s) but runs
+    slower than eager (docs/model.md)."""
+    fast = copy.deepcopy(model).eval()
+    fast.point_encoder = None
+    fast.requires_grad_(False)
+    if channels_last:
+        fast = fast.to(memory_format=torch.channels_last)
+    return FastGlissandoNet(fast, channels_last)
