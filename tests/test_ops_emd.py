@@ -1,0 +1,151 @@
+"""Earth mover's distance: exact against brute force, auction against exact."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from glissando.ops import auction_assignment, emd, emd_assignment, emd_naive, matched_distance
+
+
+def _pair(seed: int, batch: int, n: int, dtype=torch.float64, shape_like: bool = False):
+    g = torch.Generator().manual_seed(seed)
+    if shape_like:
+        # Two samplings of the same sphere, one jittered: what a trained decoder's output and its
+        # ground truth look like (small, structured distances).
+        def sphere():
+            v = torch.randn(batch, n, 3, generator=g, dtype=torch.float64)
+            return 0.5 * v / v.norm(dim=-1, keepdim=True)
+
+        x = sphere()
+        y = sphere() + 0.01 * torch.randn(batch, n, 3, generator=g, dtype=torch.float64)
+    else:
+        x = torch.rand(batch, n, 3, generator=g, dtype=torch.float64)
+        y = torch.rand(batch, n, 3, generator=g, dtype=torch.float64)
+    return x.to(dtype), y.to(dtype)
+
+
+def _is_permutation(perm: torch.Tensor) -> bool:
+    n = perm.shape[-1]
+    return bool((perm.sort(dim=-1).values == torch.arange(n)).all())
+
+
+@pytest.mark.parametrize("batch,n", [(1, 1), (1, 2), (2, 4), (3, 6)])
+def test_exact_matches_brute_force_values_and_gradients(batch, n):
+    for seed in range(5):
+        x, y = _pair(seed, batch, n)
+        x_fast, y_fast = x.clone().requires_grad_(), y.clone().requires_grad_()
+        x_ref, y_ref = x.clone().requires_grad_(), y.clone().requires_grad_()
+        fast = emd(x_fast, y_fast, method="exact")
+        ref = emd_naive(x_ref, y_ref)
+        torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-12)
+        weights = torch.arange(1.0, batch + 1, dtype=torch.float64)
+        grads_fast = torch.autograd.grad((fast * weights).sum(), (x_fast, y_fast))
+        grads_ref = torch.autograd.grad((ref * weights).sum(), (x_ref, y_ref))
+        for a, b in zip(grads_fast, grads_ref):
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_auction_matches_brute_force_on_tiny_clouds():
+    # Auction's bound (1% of the mean cost) is loose for N <= 6: check the permutation property
+    # and the bound itself against the brute-force optimum.
+    for seed in range(10):
+        x, y = _pair(seed, 2, 6)
+        perm = emd_assignment(x, y, method="auction")
+        assert _is_permutation(perm)
+        optimum = emd_naive(x, y)
+        assert bool((matched_distance(x, y, perm) <= optimum * 1.01 + 1e-6).all())
+
+
+@pytest.mark.parametrize("n", [32, 128, 400])
+@pytest.mark.parametrize("shape_like", [False, True])
+@pytest.mark.parametrize("candidates", [0, 8, 32])
+def test_auction_within_stated_tolerance_of_exact(n, shape_like, candidates):
+    x, y = _pair(n, 2, n, torch.float32, shape_like=shape_like)
+    centroid = y.mean(dim=1, keepdim=True)
+    cost = torch.cdist(x - centroid, y - centroid, compute_mode="donot_use_mm_for_euclid_dist")
+    perm = auction_assignment(cost, rel_tol=0.01, candidates=candidates)
+    assert perm.shape == (2, n) and perm.dtype == torch.int64
+    assert _is_permutation(perm)
+    exact = emd(x.double(), y.double(), method="exact")
+    approx = matched_distance(x.double(), y.double(), perm)
+    relative_error = (approx - exact) / exact
+    # An assignment can only be as good as the optimum (up to float rounding) ...
+    assert bool((relative_error > -1e-9).all())
+    # ... and the auction's eps_final guarantees at most rel_tol above it.
+    assert bool((relative_error < 0.01).all()), relative_error
+
+
+def test_emd_auction_default_path_within_tolerance():
+    x, y = _pair(11, 3, 300, torch.float32, shape_like=True)
+    approx = emd(x.double(), y.double(), method="auction")
+    exact = emd(x.double(), y.double(), method="exact")
+    assert bool((approx >= exact - 1e-9).all()) and bool((approx <= exact * 1.01).all())
+
+
+def test_auction_recovers_a_shuffle_exactly():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 300, 3, generator=g)
+    shuffle = torch.stack([torch.randperm(300, generator=g) for _ in range(2)])
+    y = torch.gather(x, 1, shuffle[..., None].expand(-1, -1, 3))
+    perm = emd_assignment(x, y, method="auction")
+    # x[i] == y[j] exactly when shuffle[j] == i: the optimum (cost 0) is the inverse shuffle.
+    assert torch.equal(perm, shuffle.argsort(dim=1))
+    assert emd(x, y).max().item() < 1e-5
+
+
+def test_auction_assignment_on_known_cost_matrix():
+    # Optimal is the anti-diagonal (cost 0); the diagonal costs 1 per person.
+    n = 5
+    cost = 1.0 - torch.eye(n).flip(1)
+    cost = cost + torch.eye(n) * 0.5
+    perm = auction_assignment(cost[None], rel_tol=1e-3)
+    assert perm[0].tolist() == [4, 3, 2, 1, 0]
+
+
+def test_emd_gradient_is_mean_unit_vector_of_matched_pairs():
+    x, y = _pair(3, 2, 50)
+    x.requires_grad_()
+    value = emd(x, y, method="exact")
+    (grad,) = torch.autograd.grad(value.sum(), x)
+    perm = emd_assignment(x.detach(), y, method="exact")
+    diff = x.detach() - torch.gather(y, 1, perm[..., None].expand(-1, -1, 3))
+    expected = diff / diff.norm(dim=-1, keepdim=True) / 50
+    torch.testing.assert_close(grad, expected, rtol=1e-6, atol=1e-9)
+    # Coincident points: finite (zero) gradient thanks to the eps inside the sqrt.
+    same = y.clone().requires_grad_()
+    (grad_same,) = torch.autograd.grad(emd(same, y, method="exact").sum(), same)
+    assert bool(torch.isfinite(grad_same).all()) and grad_same.abs().max().item() == 0.0
+
+
+def test_emd_errors():
+    x, y = _pair(0, 2, 8)
+    with pytest.raises(ValueError, match=r"equal size, got x with N=8 and y with N=7"):
+        emd(x, y[:, :7])
+    with pytest.raises(ValueError, match=r"same batch size, got 2 and 1"):
+        emd(x, y[:1])
+    with pytest.raises(ValueError, match=r"x must have shape \(B, N, 3\)"):
+        emd(x[0], y[0])
+    with pytest.raises(ValueError, match=r"method must be one of \('auction', 'exact'\)"):
+        emd(x, y, method="sinkhorn")
+    bad = x.clone()
+    bad[0, 1, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"x contains 1 non-finite"):
+        emd(bad, y, method="exact")
+    with pytest.raises(ValueError, match=r"N=9 > 8 is too many"):
+        emd_naive(torch.zeros(1, 9, 3), torch.zeros(1, 9, 3))
+
+
+def test_auction_candidate_lists_cannot_trap_it():
+    # Every person's candidate list holds the same few objects (x is a tight cluster beside
+    # y's corner): the candidate stage cannot assign everybody, the full-row stage must.
+    g = torch.Generator().manual_seed(5)
+    x = 0.01 * torch.rand(2, 150, 3, generator=g) - 0.5
+    y = torch.rand(2, 150, 3, generator=g)
+    centroid = y.mean(dim=1, keepdim=True)
+    cost = torch.cdist(x - centroid, y - centroid, compute_mode="donot_use_mm_for_euclid_dist")
+    perm = auction_assignment(cost, rel_tol=0.01, candidates=8)
+    assert _is_permutation(perm)
+    exact = emd(x.double(), y.double(), method="exact")
+    approx = matched_distance(x.double(), y.double(), perm)
+    assert bool((approx <= exact * 1.01).all())
