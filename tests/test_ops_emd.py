@@ -149,3 +149,55 @@ def test_auction_candidate_lists_cannot_trap_it():
     exact = emd(x.double(), y.double(), method="exact")
     approx = matched_distance(x.double(), y.double(), perm)
     assert bool((approx <= exact * 1.01).all())
+
+
+def _relative_error_of(perm, x, y):
+    exact = emd(x.double(), y.double(), method="exact")
+    return (matched_distance(x.double(), y.double(), perm) - exact) / exact
+
+
+def _cost(x, y):
+    centroid = y.mean(dim=1, keepdim=True)
+    return torch.cdist(x - centroid, y - centroid, compute_mode="donot_use_mm_for_euclid_dist")
+
+
+@pytest.mark.parametrize("rel_tol", [0.003, 0.05, 0.2])
+@pytest.mark.parametrize("shape_like", [False, True])
+def test_auction_certificate_respects_other_tolerances(rel_tol, shape_like):
+    # The CPU auction stops as soon as its duality certificate proves rel_tol; a looser
+    # tolerance must still hold, and a tighter one must be reached.
+    x, y = _pair(7, 3, 256, torch.float32, shape_like=shape_like)
+    perm = auction_assignment(_cost(x, y), rel_tol=rel_tol)
+    assert _is_permutation(perm)
+    relative_error = _relative_error_of(perm, x, y)
+    assert bool((relative_error > -1e-9).all())
+    assert bool((relative_error < rel_tol).all()), relative_error
+
+
+@pytest.mark.parametrize("candidates", [0, 32])
+def test_auction_failed_certificate_falls_back_to_guaranteed_phase(monkeypatch, candidates):
+    # An intermediate target eps far too large for the certificate: the auction must then scale
+    # again on full rows (candidate lists) or run its full-row phase at the guaranteed eps
+    # (full rows throughout), and still meet the bound.
+    import importlib
+
+    emd_module = importlib.import_module("glissando.ops.emd")  # the attribute is the function
+    monkeypatch.setattr(emd_module, "_TARGET_FACTOR", 60.0)
+    for shape_like in (False, True):
+        x, y = _pair(9, 2, 300, torch.float32, shape_like=shape_like)
+        perm = auction_assignment(_cost(x, y), rel_tol=0.01, candidates=candidates)
+        assert _is_permutation(perm)
+        assert bool((_relative_error_of(perm, x, y) < 0.01).all())
+
+
+@pytest.mark.parametrize("candidates", [0, 16])
+@pytest.mark.parametrize("sequential_tail", [0, 64])
+def test_torch_auction_path_within_tolerance(candidates, sequential_tail):
+    # The torch implementation (used for GPU tensors) run on CPU tensors.
+    from glissando.ops.emd import _auction
+
+    x, y = _pair(13, 2, 200, torch.float32, shape_like=True)
+    perm = _auction(_cost(x, y), 0.01, 5.0, 0.0, sequential_tail, 1_000_000, candidates)
+    assert _is_permutation(perm)
+    relative_error = _relative_error_of(perm, x, y)
+    assert bool((relative_error > -1e-9).all()) and bool((relative_error < 0.01).all())

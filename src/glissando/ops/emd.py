@@ -13,15 +13,14 @@ the gradient finite where two points coincide and biases the value by at most 1e
 - ``method="exact"``: ``scipy.optimize.linear_sum_assignment`` on the float64 distance matrix; the
   reference and the metric (DESIGN section 3). scipy releases the GIL there, so a batch runs on a
   thread pool (measured 1.8x on 2 cores at N=2048).
-- ``method="auction"``: Bertsekas' auction algorithm with epsilon scaling, in torch, vectorised
-  over the batch (runs on GPU; on CPU the sequential tail of each phase switches to one-bid-at-a-
-  time numpy, see ``auction_assignment``). Its result is a permutation whose mean cost is at most
-  ``eps_final`` above the optimum (auction theory: total cost within N * eps). We pick
-  ``eps_final = max(rel_tol * LB, 1e-5 * max cost)`` with the lower bound
-  ``LB = max(mean_i min_j C_ij, mean_j min_i C_ij) <= EMD``, so the relative error is
-  **guaranteed** <= ``rel_tol`` (default 1%) unless the clouds nearly coincide (LB below
-  1e-3 x the largest distance), up to float32 rounding of the costs. Measured errors are ~50x
-  below the bound (docs/ops.md).
+- ``method="auction"``: Bertsekas' auction algorithm with epsilon scaling, vectorised over the
+  batch (numpy on CPU, torch on other devices; see ``auction_assignment``). Its result's mean
+  cost is **guaranteed** at most ``rel_tol`` (default 1%) above the optimum, proved per cloud by
+  a duality certificate (any prices give a lower bound of the optimum) or by the auction
+  theorem (total cost within N * eps of optimal after a full-row phase at eps <= rel_tol x a
+  lower bound / N), unless the clouds nearly coincide (eps is floored at 1e-5 x the largest
+  distance), up to float32 rounding of the costs. Measured errors are ~10x below the bound
+  (docs/ops.md).
 """
 
 from __future__ import annotations
@@ -41,6 +40,8 @@ _SQRT_EPS = 1e-12
 # Candidate-stage rounds without a new minimum of unassigned persons before handing over to the
 # full-row stage (normal phases set a new minimum every few rounds).
 _STALL_ROUNDS = 50
+# Vectorised rounds reading at most this many cost entries use full rows (cheap and exact).
+_DENSE_ENTRIES = 1 << 16
 _METHODS = ("auction", "exact")
 
 
@@ -89,43 +90,52 @@ def auction_assignment(
     rel_tol: float = 0.01,
     scale_factor: float = 5.0,
     phase_tail_fraction: float = 0.0,
-    sequential_tail: int = 64,
+    sequential_tail: int = 4,
     candidates: int = 32,
     max_rounds: int = 1_000_000,
 ) -> torch.Tensor:
     """Near-optimal assignment of an equal-size cost matrix by the auction algorithm.
 
-    Jacobi (all unassigned persons bid at once, vectorised over the batch) forward auction with
-    epsilon scaling. Savings over the textbook version, none of which weakens the bound:
+    Forward auction with epsilon scaling, vectorised over the batch. The result's mean cost is
+    **at most ``rel_tol`` (relative) above the optimum**, proved for every cloud by one of:
 
-    - candidate lists: the scaling phases run with each person bidding only over its
-      ``candidates`` cheapest objects (a bid reads k columns instead of N); the resulting prices
-      and assignment warm-start a final full-row phase at ``eps_final`` that first undoes every
-      assignment violating eps-complementary slackness (eps-CS) over all N objects, so the
-      guarantee is the dense auction's. (Measured: 2-4x faster at N=2048.)
-    - at the start of a scaling phase only the assignments that violate eps-CS for the new
-      epsilon are undone; prices are kept;
-    - optionally (``phase_tail_fraction > 0``) an intermediate phase ends once at most that
-      fraction of every cloud is unassigned (off by default: the leftovers then bid at a
-      smaller eps, which measured slower);
-    - the tail of a phase, where a few evicted persons bid one after the other in long chains, is
-      sequential by nature; once at most ``sequential_tail`` persons bid, CPU tensors switch to a
-      Gauss-Seidel loop (one bid at a time, the textbook auction) over numpy views of the same
-      memory, because a vectorised round then costs ~25 tensor-op dispatches for a few bids.
-      GPU tensors stay in the vectorised loop.
+    - a duality certificate: for any prices p, ``D = sum_i min_j (C_ij + p_j) - sum_j p_j`` (and
+      its tightening ``sum_i u_i + sum_j min_i (C_ij - u_i)``) is a lower bound of the optimal
+      total cost, so ``P - D <= rel_tol * D`` for the assignment's total P proves the bound
+      whatever produced P (checked over all N objects in float64 sums);
+    - the auction theorem: a phase whose every bid read full rows ends with eps-complementary
+      slackness over all objects, hence ``P <= OPT + N * eps``; its eps is at most
+      ``rel_tol * D_best / N`` with D_best the best lower bound so far (at least
+      ``N * max(mean row min, mean column min)``).
 
-    Every bid keeps eps-CS (over the rows it reads), so at the end the mean cost is within
-    ``eps_final`` of the optimum.
+    CPU tensors (``_auction_cpu``, numpy on the tensors' memory, one torch thread):
+
+    - Jacobi rounds (all unassigned persons bid at once, highest bid per object wins) over each
+      person's ``candidates`` cheapest objects while many persons bid, over full rows once a
+      round reads at most ``_DENSE_ENTRIES`` costs, and for the rest of a phase whose count of
+      bidders stopped falling (persons whose lists cover too few objects);
+    - at most ``sequential_tail`` bidders: one bid at a time (Gauss-Seidel, full rows);
+    - after each phase the certificate is evaluated; a cloud stops as soon as it is proved;
+      otherwise eps is divided by ``scale_factor`` (landing on ``_TARGET_FACTOR`` times the
+      guaranteed eps, where the certificate usually succeeds, rather than just above it), only
+      the assignments violating eps-CS for the new eps are undone, prices are kept; if the
+      target phase is not certified, eps-scaling restarts on full rows only from the largest
+      eps-CS violation (the candidate lists misled the phases), down to the guaranteed eps.
+
+    Other devices (``_auction``, torch): the previous scheme (candidate-list scaling phases,
+    then a full-row phase at ``eps_final = max(rel_tol * LB, 1e-5 * max cost)``, LB = max(mean
+    row min, mean column min); ``phase_tail_fraction`` applies there only).
+
+    Both floors eps at 1e-5 x the largest cost (float32 prices), so the bound is proved only
+    when the clouds do not nearly coincide (LB above ~1e-3 x the largest cost).
 
     Args:
         cost: (B, N, N) float tensor, cost[b, i, j] >= 0 of matching person i with object j.
-        rel_tol: final epsilon as a fraction of the lower bound max(mean row min, mean column
-            min) of the optimal mean cost, hence the guaranteed relative error (a floor of 1e-5
-            x the largest cost keeps float32 prices meaningful).
+        rel_tol: guaranteed relative excess of the mean cost over the optimum.
         scale_factor: epsilon divisor between phases.
-        phase_tail_fraction: unassigned fraction at which an intermediate phase ends.
-        sequential_tail: bidder count below which CPU runs switch to Gauss-Seidel bidding.
-        candidates: candidate-list length k of the scaling phases (0, 1 or >= N: full rows).
+        phase_tail_fraction: unassigned fraction at which an intermediate phase ends (non-CPU).
+        sequential_tail: bidder count at or below which CPU runs bid one at a time.
+        candidates: candidate-list length k (0, 1 or >= N: full rows only).
         max_rounds: safety limit on vectorised bidding rounds (RuntimeError when exceeded).
 
     Returns:
@@ -143,21 +153,13 @@ def auction_assignment(
             max_rounds,
             candidates,
         )
-    # Thousands of tiny tensor ops: OpenMP fork/join would dominate them, and on a loaded
-    # machine a descheduled worker thread stalls every op (measured: 20x slower with 2 threads
-    # than with 1 on the shared 2-core machine). The few large ops lose little.
+    # Thousands of tiny ops: OpenMP fork/join would dominate them, and on a loaded machine a
+    # descheduled worker thread stalls every op (measured: 20x slower with 2 threads than with 1
+    # on the shared 2-core machine). The few large ops lose little.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _auction(
-            cost,
-            rel_tol,
-            scale_factor,
-            phase_tail_fraction,
-            sequential_tail,
-            max_rounds,
-            candidates,
-        )
+        return _auction_cpu(cost, rel_tol, scale_factor, sequential_tail, candidates, max_rounds)
     finally:
         torch.set_num_threads(threads)
 
@@ -273,6 +275,219 @@ def _auction(
         eps = torch.maximum(eps / scale_factor, eps_final)
         undo_violations(benefit_rows, dense_keys, eps)
     return (state.assign[:total] % n).view(batch, n)
+
+
+# Certificate factor: an intermediate phase's eps for which the certificate usually succeeds.
+_TARGET_FACTOR = 2.5
+_START_DIVISOR = 4.0
+
+
+@torch.no_grad()
+def _auction_cpu(
+    cost: torch.Tensor,
+    rel_tol: float,
+    scale_factor: float,
+    sequential_tail: int,
+    candidates: int,
+    max_rounds: int,
+) -> torch.Tensor:
+    """CPU auction on numpy arrays (see ``auction_assignment``). Returns (B, N) int64."""
+    batch, n, _ = cost.shape
+    if n == 1:
+        return torch.zeros((batch, 1), dtype=torch.int64)
+    cost = cost.detach().to(torch.float32).contiguous()
+    auction = _NumpyAuction(cost.numpy(), candidates, sequential_tail, max_rounds)
+    cost_np = auction.cost
+    max_cost = cost_np.reshape(batch, -1).max(axis=1).astype(np.float64)
+    # Totals (sum over persons) of lower bounds of the optimal cost.
+    mean_row_min = cost_np.min(axis=2).mean(axis=1, dtype=np.float64)
+    mean_col_min = cost_np.min(axis=1).mean(axis=1, dtype=np.float64)
+    dual_best = n * np.maximum(mean_row_min, mean_col_min)
+    cost_floor = 1e-5 * max_cost  # keeps float32 prices meaningful (nearly coincident clouds)
+    eps = np.maximum(max_cost / _START_DIVISOR, cost_floor)
+    done = np.zeros(batch, dtype=bool)
+    dense_phase = not auction.use_candidates
+    full_rows_only = not auction.use_candidates
+    while True:
+        exact = auction.run_phase(eps, dense_phase)
+        own_cost, row_best = auction.phase_end(cost, done)
+        primal = own_cost.sum(axis=1, dtype=np.float64)
+        price = auction.price.reshape(batch, n)
+        dual = row_best.sum(axis=1, dtype=np.float64) - price.sum(axis=1, dtype=np.float64)
+        dual[done] = -np.inf  # finished clouds: row_best was not computed
+        # The column pass tightens the dual (~2x smaller gap); only worth it near the end.
+        near = ~done & (n * eps <= 6.0 * rel_tol * np.maximum(dual_best, dual))
+        for b in np.flatnonzero(near):
+            col_best = (cost[b] - torch.from_numpy(row_best[b])[:, None]).amin(dim=0)
+            dual[b] = max(
+                dual[b], float(row_best[b].sum(dtype=np.float64) + col_best.double().sum())
+            )
+        dual_best = np.maximum(dual_best, dual)
+        eps_min = np.maximum(rel_tol * dual_best / n, cost_floor)
+        at_floor = eps <= eps_min * (1 + 1e-6)
+        certified = primal - dual_best <= rel_tol * dual_best
+        done |= certified | (at_floor & exact)
+        if done.all():
+            break
+        target = _TARGET_FACTOR * eps_min
+        failed = ~done & (eps <= target * (1 + 1e-6))
+        new_eps = eps / scale_factor
+        # Land on the target instead of a phase just above it.
+        new_eps = np.where(new_eps < 3.0 * target, target, new_eps)
+        if failed.any() and not full_rows_only:
+            # The candidate lists misled the phases (e.g. nearly 1-D clouds, whose nearest
+            # objects all lie on one side): a full-row phase at the floor would have to repair
+            # violations far larger than its eps (a price war). Scale again, on full rows only,
+            # from the largest violation of complementary slackness.
+            full_rows_only = True
+            slack = own_cost + auction.price[auction.assign].reshape(batch, n) - row_best
+            new_eps = np.where(failed, slack.max(axis=1).astype(np.float64), new_eps)
+        elif failed.any():
+            new_eps = np.where(failed, eps_min, new_eps)  # failed target on full rows: floor
+        eps = np.where(done, eps, np.maximum(new_eps, eps_min))
+        dense_phase = full_rows_only or bool((eps <= eps_min * (1 + 1e-6))[~done].all())
+        auction.undo_violations(row_best, eps, done)
+    return torch.from_numpy(auction.permutation())
+
+
+class _NumpyAuction:
+    """Forward auction state on numpy arrays, flat over the batch: person key b*N + i, object
+    key b*N + j. ``price[object]``, ``assign[person]`` (object key or -1), ``owner[object]``
+    (person key or -1). Reduced cost of a bid: cost + price (a person takes the cheapest)."""
+
+    def __init__(self, cost: np.ndarray, candidates: int, sequential_tail: int, max_rounds: int):
+        batch, n, _ = cost.shape
+        self.cost, self.batch, self.n = cost, batch, n
+        self.total = total = batch * n
+        self.rows = cost.reshape(total, n)
+        self.base = np.repeat(np.arange(batch, dtype=np.int64) * n, n)
+        self.price = np.zeros(total, dtype=np.float32)
+        self.assign = np.full(total, -1, dtype=np.int64)
+        self.owner = np.full(total, -1, dtype=np.int64)
+        self.best_bid = np.full(total, -np.inf, dtype=np.float32)  # scratch, reset after use
+        self.slot = np.full(total, -1, dtype=np.int64)  # scratch, reset after use
+        self.arange = np.arange(total)
+        self.sequential_tail = sequential_tail
+        self.max_rounds, self.rounds = max_rounds, 0
+        self.use_candidates = 2 <= candidates < n
+        if self.use_candidates:
+            cand = np.argpartition(self.rows, candidates - 1, axis=1)[:, :candidates]
+            self.cand_cost = np.take_along_axis(self.rows, cand, axis=1)
+            self.cand_keys = cand + self.base[:, None]
+
+    def permutation(self) -> np.ndarray:
+        return (self.assign - self.base).reshape(self.batch, self.n)
+
+    def run_phase(self, eps: np.ndarray, dense: bool) -> bool:
+        """Bid until every person is assigned. Returns whether every bid read full rows (then
+        eps-CS holds over all objects: the auction's N * eps bound applies)."""
+        eps_person = np.repeat(eps.astype(np.float32), self.n)
+        bidders = np.flatnonzero(self.assign < 0)
+        exact = True
+        fewest, since_fewest = bidders.size + 1, 0
+        while bidders.size:
+            count = bidders.size
+            if count <= self.sequential_tail:
+                self.gauss_seidel(bidders.tolist(), eps)
+                break
+            if count < fewest:
+                fewest, since_fewest = count, 0
+            else:
+                since_fewest += 1
+            self.rounds += 1
+            if self.rounds > self.max_rounds:
+                raise RuntimeError(f"auction did not converge in {self.max_rounds} rounds")
+            # Few bidders: full rows cost little. Candidate lists stalled (persons whose lists
+            # cover fewer objects than persons): full rows for the rest of the phase.
+            full = dense or count * self.n <= _DENSE_ENTRIES or since_fewest > _STALL_ROUNDS
+            exact &= full
+            bidders = self.bid_round(bidders, eps_person, full)
+        return exact
+
+    def bid_round(self, bidders: np.ndarray, eps_person: np.ndarray, full: bool) -> np.ndarray:
+        """One Jacobi round; returns the unassigned persons afterwards."""
+        k = self.arange[: bidders.size]
+        if full:
+            reduced = self.rows[bidders] + self.price.reshape(self.batch, self.n)[bidders // self.n]
+            best = reduced.argmin(axis=1)
+            key = best + self.base[bidders]
+        else:
+            keys = self.cand_keys[bidders]
+            reduced = self.cand_cost[bidders] + self.price[keys]
+            best = reduced.argmin(axis=1)
+            key = keys[k, best]
+        first = reduced[k, best]
+        reduced[k, best] = np.inf
+        second = np.minimum.reduce(reduced, axis=1)
+        bid = self.price[key] + (second - first) + eps_person[bidders]
+        sorted_key = np.sort(key)
+        if not (sorted_key[1:] == sorted_key[:-1]).any():
+            # No two bids for one object (most tail rounds): every bidder wins.
+            evicted = self.owner[key]
+            self.owner[key] = bidders
+            self.assign[bidders] = key
+            self.price[key] = bid
+            evicted = evicted[evicted >= 0]
+            self.assign[evicted] = -1
+            return evicted
+        # Highest bid per object wins; among equal bids, whichever write lands in slot.
+        best_bid, slot = self.best_bid, self.slot
+        np.maximum.at(best_bid, key, bid)
+        top = bid == best_bid[key]
+        slot[key[top]] = k[top]
+        won = slot[key] == k
+        best_bid[key] = -np.inf
+        slot[key] = -1
+        won_key, winner = key[won], bidders[won]
+        evicted = self.owner[won_key]
+        self.owner[won_key] = winner
+        self.assign[winner] = won_key
+        self.price[won_key] = bid[won]
+        evicted = evicted[evicted >= 0]
+        self.assign[evicted] = -1
+        return np.concatenate([bidders[~won], evicted])
+
+    def gauss_seidel(self, queue: list, eps: np.ndarray) -> None:
+        """Textbook auction, one bid at a time over full rows, until every person is assigned."""
+        n, rows, price, owner, assign = self.n, self.rows, self.price, self.owner, self.assign
+        inf = np.float32(np.inf)
+        while queue:
+            person = queue.pop()
+            b = person // n
+            offset = b * n
+            reduced = rows[person] + price[offset : offset + n]
+            best = int(reduced.argmin())
+            first = reduced[best]
+            reduced[best] = inf
+            key = offset + best
+            price[key] += reduced.min() - first + eps[b]
+            previous = int(owner[key])
+            owner[key] = person
+            assign[person] = key
+            if previous >= 0:
+                assign[previous] = -1
+                queue.append(previous)
+
+    def phase_end(self, cost: torch.Tensor, done: np.ndarray):
+        """(B, N) cost of each person's object and (B, N) min_j (cost + price) over all objects
+        (torch reductions, one cloud at a time to bound the temporary memory)."""
+        batch, n = self.batch, self.n
+        own = self.rows[self.arange, self.assign - self.base].reshape(batch, n)
+        price = torch.from_numpy(self.price).view(batch, n)
+        row_best = np.empty((batch, n), dtype=np.float32)
+        for b in range(batch):
+            if not done[b]:
+                row_best[b] = (cost[b] + price[b]).amin(dim=1).numpy()
+        row_best[done] = 0.0
+        return own, row_best
+
+    def undo_violations(self, row_best: np.ndarray, eps: np.ndarray, done: np.ndarray) -> None:
+        """Unassign persons of unfinished clouds violating eps-CS (over all objects)."""
+        own = self.rows[self.arange, self.assign - self.base] + self.price[self.assign]
+        limit = row_best.reshape(-1) + np.repeat(eps.astype(np.float32), self.n)
+        persons = np.flatnonzero((own > limit) & np.repeat(~done, self.n))
+        self.owner[self.assign[persons]] = -1
+        self.assign[persons] = -1
 
 
 class _AuctionState:
