@@ -1,0 +1,73 @@
+"""``glissando evaluate CHECKPOINT --data ROOT --split SPLIT --out DIR``: metrics and report."""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "evaluate",
+        help="evaluate a checkpoint: metrics.json, report.md, figures",
+        description=(
+            "Run inference (z = 0, no point cloud) over a split and write DIR/metrics.json, "
+            "DIR/report.md (the paper's table layout), DIR/figures/*.png and official-style "
+            "per-image results pickles in DIR/results/. See docs/evaluation.md."
+        ),
+    )
+    parser.add_argument("checkpoint", help="training checkpoint (.ckpt)")
+    parser.add_argument("--data", required=True, help="dataset root (NOCS layout)")
+    parser.add_argument(
+        "--split", default="camera_val", help="split to evaluate (default camera_val)"
+    )
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--baseline",
+        default=None,
+        metavar="CKPT",
+        help="second checkpoint reported beside the first (e.g. the no-point-encoder ablation)",
+    )
+    parser.add_argument(
+        "--train-split",
+        default="camera_train",
+        help="split the category-mean baseline is fitted on ('none' to skip)",
+    )
+    parser.add_argument("--no-occlusion", action="store_true", help="skip the occlusion study")
+    parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+    parser.add_argument("--max-samples", type=int, default=None, help="evaluate at most N objects")
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--num-workers", type=int, default=0)
+    parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    parser.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from glissando.errors import UserError
+    from glissando.evaluate import evaluate
+
+    if args.batch_size < 1:
+        raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.max_samples is not None and args.max_samples < 1:
+        raise UserError(f"--max-samples must be >= 1, got {args.max_samples}")
+    if not Path(args.data).is_dir():
+        raise UserError(f"--data {args.data}: folder not found")
+    device = args.device
+    if device is None:
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    evaluate(
+        args.checkpoint,
+        args.data,
+        args.split,
+        args.out,
+        baseline_checkpoint=args.baseline,
+        train_split=None if args.train_split.lower() == "none" else args.train_split,
+        occlusion=not args.no_occlusion,
+        max_samples=args.max_samples,
+        batch_size=args.batch_size,
+        num_workers=args.num_workers,
+        device=device,
+        figures=not args.no_figures,
+    )
+    return 0

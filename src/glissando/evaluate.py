@@ -1,0 +1,796 @@
+"""Evaluation of a checkpoint over a split: ``metrics.json``, ``report.md``, figures, pickles.
+
+Inference follows the paper: the point encoder is never run (z = 0, no point cloud, no pose in).
+Per object crop we compute (DESIGN 1 units):
+
+- ``chamfer_x1000``: squared-distance Chamfer, two directions summed, between the predicted and the
+  ground-truth canonical clouds (NOCS frame, diagonal 1), x1000;
+- ``app_0.2`` / ``app_0.5``: APP (FORMATS 1.8) between the ground-truth cloud under the ground-truth
+  pose and the predicted cloud under the predicted pose (metres);
+- ``rot_err_deg`` (symmetric categories and hidden-handle mugs: angle between the y axes),
+  ``trans_err_cm`` and ``acc_10deg10cm`` (both within 10 degrees and 10 cm);
+- ``scale_err_pct``: ``100 |s_hat / s - 1|``.
+
+Scale-dependent metrics (APP, 3D IoU mAP) are computed with the predicted scale and again with the
+ground-truth scale (rows labelled "GT scale"). Per-category values are means over the objects of
+the category; **overall = mean over categories** (the paper's convention, stated in its rebuttal
+note); ``all_objects`` in metrics.json is the mean over every object.
+
+The NOCS mAP family (3D IoU 25/50/75, 5deg2cm ... 10deg10cm) is computed by
+:func:`glissando.metrics.nocs_map` from per-image predictions (one prediction per ground-truth
+object crop, score 1), which are also written as official-style results pickles
+(``results/results_<split>_<image>.pkl``) for other tools.
+
+Baselines in the same report: **category mean** (per category, the *medoid* training shape, i.e. the
+training instance with the lowest mean Chamfer to the other training instances, with the chordal
+mean rotation, the mean log scale and the mean translation in the crop parameterisation of the
+training split: centre offset from the crop centre in crop sides and metric crop width at the
+object, ``z W / f``) and, when given, a second checkpoint (``--baseline``, e.g. Glissando-Net*).
+
+Occlusion study (paper Table 7): the same split with a black block of 1/3 of the crop at the top,
+bottom, left, right or centre (the loader's ``occlusion`` option), Chamfer and 10deg10cm per case.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from glissando.errors import UserError
+
+OCCLUSIONS = ("top", "bottom", "left", "right", "centre")
+#: Per-object metrics aggregated in the tables (name -> higher is better).
+OBJECT_METRICS = {
+    "chamfer_x1000": False,
+    "app_0.2": True,
+    "app_0.5": True,
+    "app_0.2_gt_scale": True,
+    "app_0.5_gt_scale": True,
+    "rot_err_deg": False,
+    "trans_err_cm": False,
+    "acc_10deg10cm": True,
+    "scale_err_pct": False,
+}
+
+
+# --------------------------------------------------------------------------------------------------
+# Inference
+
+
+def _batches(dataset, batch_size: int, num_workers: int):
+    import torch
+
+    from glissando.data.schema import SkipBadSamples, skip_bad_collate
+
+    loader = torch.utils.data.DataLoader(
+        SkipBadSamples(dataset),
+        batch_size=batch_size,
+        shuffle=False,
+        num_workers=num_workers,
+        collate_fn=skip_bad_collate,
+    )
+    yield from loader
+
+
+def predict_dataset(
+    model,
+    dataset,
+    batch_size: int = 32,
+    num_workers: int = 0,
+    device: str = "cpu",
+    keep_images: int = 0,
+    progress: bool = False,
+) -> tuple[list[dict[str, Any]], int]:
+    """Run ``model`` (eval mode, z = 0) over ``dataset``.
+
+    Returns ``(records, skipped)``: one dict of numpy arrays per object (``pred_points (N,3)``,
+    ``R_pred``, ``t_pred``, ``s_pred``, ground truth ``points``, ``R``, ``t``, ``s``, ``K_crop``,
+    ``category``, ``symmetric``, ``handle_visible``, ``image_id``, ``instance_id``, ``crop_box``;
+    the first ``keep_images`` records also keep ``image (3,H,W)``) and the number of bad samples
+    skipped.
+    """
+    import torch
+
+    model = model.to(device).eval()
+    records: list[dict[str, Any]] = []
+    skipped = 0
+    total = len(dataset)
+    start = time.perf_counter()
+    with torch.no_grad():
+        for batch in _batches(dataset, batch_size, num_workers):
+            if batch is None:
+                skipped += batch_size
+                continue
+            skipped += len(batch.get("skipped") or [])
+            output = model(batch["image"].to(device), batch["K_crop"].to(device))
+            pred = {
+                "pred_points": output.points.float().cpu().numpy(),
+                "R_pred": output.rotation.float().cpu().numpy(),
+                "t_pred": output.translation.float().cpu().numpy(),
+                "s_pred": output.scale.float().reshape(-1).cpu().numpy(),
+            }
+            B = pred["R_pred"].shape[0]
+            for i in range(B):
+                record = {k: v[i] for k, v in pred.items()}
+                for key in ("R", "t", "K_crop", "crop_box"):
+                    record[key] = batch[key][i].float().numpy()
+                record["s"] = float(batch["s"].reshape(-1)[i])
+                if batch.get("points") is not None:
+                    record["points"] = batch["points"][i].float().numpy()
+                for key in ("category", "image_id", "instance_id"):
+                    record[key] = batch[key][i]
+                record["category_id"] = int(batch["category_id"][i])
+                record["symmetric"] = bool(batch["symmetric"][i])
+                record["handle_visible"] = bool(batch["handle_visible"][i])
+                if len(records) < keep_images:
+                    record["image"] = batch["image"][i].float().numpy()
+                records.append(record)
+            if progress:
+                done = len(records) + skipped
+                rate = done / max(time.perf_counter() - start, 1e-9)
+                print(f"    {done}/{total} objects ({rate:.1f}/s)", flush=True)
+    return records, skipped
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-object metrics
+
+
+def _symmetric_eval(record: Mapping) -> bool:
+    return bool(record["symmetric"]) or (
+        record["category"] == "mug" and not record["handle_visible"]
+    )
+
+
+def _posed(points: np.ndarray, R: np.ndarray, t: np.ndarray, s: float) -> np.ndarray:
+    return s * points @ np.asarray(R).T + np.asarray(t)
+
+
+def object_metrics(records: list[dict[str, Any]]) -> None:
+    """Add the per-object metrics of the module docstring to every record (in place)."""
+    from glissando import metrics
+
+    if not records:
+        return
+    has_points = all("points" in r for r in records)
+    if has_points:
+        pred = np.stack([r["pred_points"] for r in records])
+        gt = np.stack([r["points"] for r in records])
+        chamfer = np.asarray(metrics.chamfer_x1000(pred, gt), dtype=float).reshape(-1)
+    for i, record in enumerate(records):
+        symmetric = _symmetric_eval(record)
+        rot = float(metrics.rotation_error_deg(record["R_pred"], record["R"], symmetric=symmetric))
+        trans = float(metrics.translation_error_cm(record["t_pred"], record["t"]))
+        record["rot_err_deg"] = rot
+        record["trans_err_cm"] = trans
+        record["acc_10deg10cm"] = float(rot < 10.0 and trans < 10.0)
+        record["scale_err_pct"] = 100.0 * abs(record["s_pred"] / record["s"] - 1.0)
+        if has_points:
+            record["chamfer_x1000"] = float(chamfer[i])
+            gt_posed = _posed(record["points"], record["R"], record["t"], record["s"])
+            for label, scale in (("", record["s_pred"]), ("_gt_scale", record["s"])):
+                pred_posed = _posed(
+                    record["pred_points"], record["R_pred"], record["t_pred"], float(scale)
+                )
+                for alpha in (0.2, 0.5):
+                    record[f"app_{alpha}{label}"] = float(
+                        metrics.app(gt_posed, pred_posed, alpha=alpha)
+                    )
+
+
+def aggregate(records: Sequence[Mapping[str, Any]], categories: Sequence[str]) -> dict:
+    """``{category: {metric: mean, "count": n}, "overall": category mean, "all_objects": ...}``."""
+    out: dict[str, dict[str, float]] = {}
+    for category in categories:
+        rows = [r for r in records if r["category"] == category]
+        if not rows:
+            continue
+        entry: dict[str, float] = {"count": len(rows)}
+        for name in OBJECT_METRICS:
+            values = [r[name] for r in rows if name in r and np.isfinite(r[name])]
+            if values:
+                entry[name] = float(np.mean(values))
+        out[category] = entry
+    present = [c for c in categories if c in out]
+    overall: dict[str, float] = {"count": int(sum(out[c]["count"] for c in present))}
+    for name in OBJECT_METRICS:
+        values = [out[c][name] for c in present if name in out[c]]
+        if values:
+            overall[name] = float(np.mean(values))
+    out["overall"] = overall
+    everything: dict[str, float] = {"count": len(records)}
+    for name in OBJECT_METRICS:
+        values = [r[name] for r in records if name in r and np.isfinite(r[name])]
+        if values:
+            everything[name] = float(np.mean(values))
+    out["all_objects"] = everything
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# NOCS mAP and results pickles
+
+
+def _extents(points: np.ndarray) -> np.ndarray:
+    """Tight-bbox extents ``(3,)`` of a canonical cloud (NOCS-normalised units)."""
+    return points.max(axis=0) - points.min(axis=0)
+
+
+def _srt(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    RT = np.eye(4)
+    RT[:3, :3] = float(s) * np.asarray(R, dtype=np.float64)
+    RT[:3, 3] = np.asarray(t, dtype=np.float64)
+    return RT
+
+
+def image_results(records: Sequence[Mapping[str, Any]], gt_scale: bool = False) -> list[dict]:
+    """Per-image dicts in the layout of the official NOCS results pickles (FORMATS 1.5).
+
+    Keys: ``image_id``, ``image_path``, ``gt_class_ids`` ``(n,)``, ``gt_RTs`` ``(n,4,4)``,
+    ``gt_scales`` ``(n,3)`` (normalised extents of the ground-truth cloud),
+    ``gt_handle_visibility``,
+    ``gt_bboxes`` ``(n,4)`` [y1,x1,y2,x2] (the crop boxes), ``pred_class_ids``, ``pred_RTs``,
+    ``pred_scales`` (extents of the predicted cloud), ``pred_scores`` (1: one prediction per
+    ground-truth object, i.e. ground-truth detection), ``pred_bboxes``.
+    ``gt_scale=True`` puts the ground-truth ``s`` in the predicted sRT.
+    """
+    by_image: dict[str, list[Mapping[str, Any]]] = {}
+    for record in records:
+        by_image.setdefault(record["image_id"], []).append(record)
+    results = []
+    for image_id, rows in by_image.items():
+        boxes = np.array(
+            [
+                [r["crop_box"][1], r["crop_box"][0], r["crop_box"][3], r["crop_box"][2]]
+                for r in rows
+            ],
+            dtype=np.float64,
+        )
+        gt_points = [r.get("points", r["pred_points"]) for r in rows]
+        results.append(
+            {
+                "image_id": image_id,
+                "image_path": image_id,
+                "gt_class_ids": np.array([r["category_id"] for r in rows], dtype=np.int64),
+                "gt_RTs": np.stack([_srt(r["s"], r["R"], r["t"]) for r in rows]),
+                "gt_scales": np.stack([_extents(p) for p in gt_points]),
+                "gt_handle_visibility": np.array([int(r["handle_visible"]) for r in rows]),
+                "gt_bboxes": boxes,
+                "pred_class_ids": np.array([r["category_id"] for r in rows], dtype=np.int64),
+                "pred_RTs": np.stack(
+                    [
+                        _srt(r["s"] if gt_scale else r["s_pred"], r["R_pred"], r["t_pred"])
+                        for r in rows
+                    ]
+                ),
+                "pred_scales": np.stack([_extents(r["pred_points"]) for r in rows]),
+                "pred_scores": np.ones(len(rows)),
+                "pred_bboxes": boxes.copy(),
+            }
+        )
+    return results
+
+
+def write_results_pickles(results: Sequence[Mapping], folder: Path, split: str) -> int:
+    """One ``results_<split>_<image>.pkl`` per image (numpy arrays and builtins only)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for result in results:
+        name = str(result["image_id"]).replace("/", "_").replace("\\", "_")
+        with open(folder / f"results_{split}_{name}.pkl", "wb") as handle:
+            pickle.dump({k: v for k, v in result.items() if k != "image_id"}, handle, protocol=4)
+    return len(results)
+
+
+def nocs_map_metrics(results: Sequence[Mapping]) -> dict | None:
+    """The NOCS mAP family (:func:`glissando.metrics.nocs_map`) with the legacy IoU of the
+    official code (the published numbers') and with the exact oriented-box IoU:
+    ``{"legacy": ..., "exact": ...}``; None when there are no results."""
+    from glissando import metrics
+
+    if not results:
+        return None
+    return {
+        "legacy": _plain(metrics.nocs_map(list(results), iou="legacy")),
+        "exact": _plain(metrics.nocs_map(list(results), iou="exact")),
+    }
+
+
+def _plain(value: Any) -> Any:
+    """numpy scalars / arrays inside dicts and lists -> JSON-ready Python values."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+# --------------------------------------------------------------------------------------------------
+# Category-mean baseline
+
+
+def _chordal_mean(rotations: np.ndarray) -> np.ndarray:
+    """The rotation closest (Frobenius) to the mean of ``(n, 3, 3)`` rotations."""
+    U, _, Vt = np.linalg.svd(rotations.mean(axis=0))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def crop_translation_params(t: np.ndarray, K_crop: np.ndarray, size_wh: tuple[int, int]):
+    """``t (3,)`` m -> ``(dx, dy, log(z W / fx))``: centre offset from the crop centre in crop
+    widths / heights and the log metric crop width at the object's depth."""
+    W, H = size_wh
+    u = K_crop[0, 0] * t[0] / t[2] + K_crop[0, 1] * t[1] / t[2] + K_crop[0, 2]
+    v = K_crop[1, 1] * t[1] / t[2] + K_crop[1, 2]
+    return np.array(
+        [(u - (W - 1) / 2) / W, (v - (H - 1) / 2) / H, math.log(t[2] * W / K_crop[0, 0])]
+    )
+
+
+def decode_crop_translation(params: np.ndarray, K_crop: np.ndarray, size_wh: tuple[int, int]):
+    """Inverse of :func:`crop_translation_params` for a given crop: ``(3,)`` metres."""
+    W, H = size_wh
+    dx, dy, log_width = params
+    z = math.exp(log_width) * K_crop[0, 0] / W
+    u = (W - 1) / 2 + dx * W
+    v = (H - 1) / 2 + dy * H
+    ray = np.linalg.solve(np.asarray(K_crop, dtype=np.float64), np.array([u, v, 1.0]))
+    return ray * z
+
+
+class CategoryMeanBaseline:
+    """Per category: medoid training shape, chordal-mean rotation, mean log scale, mean crop
+    translation parameters (see the module docstring). Fit on a training split."""
+
+    def __init__(self):
+        self.shapes: dict[str, np.ndarray] = {}
+        self.rotations: dict[str, np.ndarray] = {}
+        self.log_scales: dict[str, float] = {}
+        self.crop_params: dict[str, np.ndarray] = {}
+
+    def fit(self, dataset, max_samples: int = 2000, seed: int = 0) -> CategoryMeanBaseline:
+        import torch
+
+        from glissando import ops
+        from glissando.losses import canonicalize_symmetric_rotation
+
+        rng = np.random.default_rng(seed)
+        order = rng.permutation(len(dataset))[:max_samples]
+        poses: dict[str, list] = {}
+        clouds: dict[str, dict[str, np.ndarray]] = {}
+        for index in order:
+            try:
+                sample = dataset[int(index)]
+            except Exception:  # noqa: BLE001 - a bad training file only removes one sample
+                continue
+            category = sample["category"]
+            R = np.asarray(sample["R"], dtype=np.float64)
+            if bool(sample["symmetric"]):
+                R = canonicalize_symmetric_rotation(torch.from_numpy(R)).numpy()
+            image = sample["image"]
+            size = (int(image.shape[-1]), int(image.shape[-2]))
+            params = crop_translation_params(
+                np.asarray(sample["t"], np.float64), np.asarray(sample["K_crop"], np.float64), size
+            )
+            poses.setdefault(category, []).append((R, math.log(float(sample["s"])), params))
+            if "points" in sample:
+                clouds.setdefault(category, {})[str(sample["instance_id"])] = np.asarray(
+                    sample["points"], dtype=np.float32
+                )
+        if not poses:
+            raise UserError("category-mean baseline: the training split yielded no samples")
+        for category, rows in poses.items():
+            self.rotations[category] = _chordal_mean(np.stack([r[0] for r in rows]))
+            self.log_scales[category] = float(np.mean([r[1] for r in rows]))
+            self.crop_params[category] = np.mean(np.stack([r[2] for r in rows]), axis=0)
+        for category, by_instance in clouds.items():
+            names = sorted(by_instance)
+            stack = torch.from_numpy(np.stack([by_instance[n] for n in names]))
+            n = len(names)
+            if n == 1:
+                self.shapes[category] = stack[0].numpy()
+                continue
+            # Pairwise Chamfer (symmetric), then the instance with the lowest mean to the others.
+            a = stack.repeat_interleave(n, dim=0)
+            b = stack.repeat(n, 1, 1)
+            pairwise = ops.chamfer_distance(a, b).reshape(n, n).numpy()
+            self.shapes[category] = stack[int(np.argmin(pairwise.sum(axis=1)))].numpy()
+        return self
+
+    def predict(self, record: Mapping[str, Any], num_points: int | None = None) -> dict:
+        category = record["category"]
+        if category not in self.rotations:
+            raise UserError(f"category-mean baseline: category {category!r} not in training split")
+        image_size = record.get("image_size")
+        K_crop = np.asarray(record["K_crop"], dtype=np.float64)
+        if image_size is None:
+            image_size = (int(round(2 * K_crop[0, 2] + 1)), int(round(2 * K_crop[1, 2] + 1)))
+        points = self.shapes.get(category)
+        if points is None:
+            points = np.zeros((num_points or 1, 3), np.float32)
+        return {
+            "pred_points": points,
+            "R_pred": self.rotations[category],
+            "t_pred": decode_crop_translation(self.crop_params[category], K_crop, image_size),
+            "s_pred": float(math.exp(self.log_scales[category])),
+        }
+
+
+def baseline_records(
+    baseline: CategoryMeanBaseline, records: Sequence[Mapping[str, Any]], image_size_wh
+) -> list[dict]:
+    """Ground truth of ``records`` with the baseline's predictions in place of the model's."""
+    out = []
+    for record in records:
+        row = {k: v for k, v in record.items() if k not in ("image",)}
+        row.update(baseline.predict({**record, "image_size": image_size_wh}))
+        out.append(row)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Report
+
+
+def _method_tables(methods: Mapping[str, Mapping], categories: Sequence[str]) -> str:
+    from glissando.report import category_table
+
+    text = (
+        "### Shape: Chamfer x1000 (squared distances, two directions summed; lower is better)\n\n"
+    )
+    text += category_table(methods, categories, "chamfer_x1000")
+    text += "\n### Pose: APP (alpha = 0.2 / 0.5; higher is better), predicted scale\n\n"
+    text += category_table(methods, categories, "app_0.2", "pct", second_metric="app_0.5")
+    text += "\n### Pose: APP (alpha = 0.2 / 0.5), ground-truth scale (GT scale)\n\n"
+    text += category_table(
+        methods, categories, "app_0.2_gt_scale", "pct", second_metric="app_0.5_gt_scale"
+    )
+    text += "\n### Pose: 10deg10cm accuracy (higher is better)\n\n"
+    text += category_table(methods, categories, "acc_10deg10cm", "pct")
+    text += "\n### Pose errors: mean rotation error (deg) / mean translation error (cm)\n\n"
+    text += category_table(methods, categories, "rot_err_deg", second_metric="trans_err_cm")
+    text += "\n### Size: mean relative scale error (%)\n\n"
+    text += category_table(methods, categories, "scale_err_pct")
+    return text
+
+
+def _overall_table(methods: Mapping[str, Mapping]) -> str:
+    from glissando.report import format_value, markdown_table
+
+    rows = []
+    for name, per_category in methods.items():
+        overall = per_category.get("overall", {})
+        rows.append(
+            [
+                name,
+                format_value(overall.get("chamfer_x1000")),
+                format_value(overall.get("acc_10deg10cm"), "pct"),
+                format_value(overall.get("app_0.2"), "pct")
+                + "/"
+                + format_value(overall.get("app_0.5"), "pct"),
+                format_value(overall.get("app_0.2_gt_scale"), "pct")
+                + "/"
+                + format_value(overall.get("app_0.5_gt_scale"), "pct"),
+            ]
+        )
+    return markdown_table(
+        ["method", "Chamfer x1000", "10deg10cm", "APP 0.2/0.5", "APP 0.2/0.5 (GT scale)"], rows
+    )
+
+
+#: NOCS mAP columns of the report (legacy IoU; exact IoU25/50 are added beside them).
+MAP_COLUMNS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
+
+
+def _map_table(maps: Mapping[str, Mapping | None]) -> str:
+    from glissando.report import format_value, markdown_table
+
+    rows = []
+    columns: list[str] = []
+    for result in maps.values():
+        if result:
+            columns = [k for k in _map_columns(result)]
+            break
+    if not columns:
+        return "(the NOCS mAP was not computed)\n"
+    for name, result in maps.items():
+        if not result:
+            continue
+        flat = _map_columns(result)
+        rows.append([name] + [format_value(flat.get(k), "pct", 1) for k in columns])
+    return markdown_table(["method", *columns], rows)
+
+
+def _map_columns(result: Mapping) -> dict[str, float]:
+    """The reported NOCS columns (FORMATS 1.7) of a :func:`nocs_map_metrics` result."""
+    flat: dict[str, float] = {}
+    legacy = (result.get("legacy") or {}).get("mAP", {})
+    exact = (result.get("exact") or {}).get("mAP", {})
+    for key in MAP_COLUMNS:
+        if key in legacy and legacy[key] is not None:
+            flat[key] = float(legacy[key])
+    for key in ("IoU25", "IoU50"):
+        if key in exact and exact[key] is not None:
+            flat[f"{key} (exact)"] = float(exact[key])
+    return flat
+
+
+def write_report(
+    out_dir: Path,
+    summary: Mapping[str, Any],
+    methods: Mapping[str, Mapping],
+    categories: Sequence[str],
+    maps: Mapping[str, Mapping | None],
+    occlusion: Mapping[str, Mapping] | None,
+    figures: Mapping[str, str],
+) -> Path:
+    """``report.md`` in the paper's table layout with the figures embedded."""
+    from glissando.report import format_value, markdown_table
+
+    lines = [f"# Glissando evaluation: {summary['split']}\n"]
+    lines.append(
+        f"Checkpoint `{summary['checkpoint']}`, data `{summary['data']}`, split "
+        f"`{summary['split']}`: {summary['objects']} objects ({summary['skipped']} bad samples "
+        f"skipped), {summary['seconds']:.1f} s. Inference with z = 0 (no point cloud, no pose "
+        "input). Per-category values are means over objects; **overall = mean over "
+        "categories**. Chamfer x1000 is squared-distance, two directions summed, on "
+        "NOCS-normalised canonical shapes.\n"
+    )
+    lines.append("## Overall (paper Table 3 layout)\n")
+    lines.append(_overall_table(methods))
+    lines.append("\n## Per category (paper Tables 1-2 layout)\n")
+    lines.append(_method_tables(methods, categories))
+    lines.append(
+        "\n## NOCS mAP (3D IoU and degree-cm; ground-truth detections, score 1; IoU columns "
+        "use the official code's legacy IoU unless marked exact)\n"
+    )
+    lines.append(_map_table(maps))
+    if occlusion:
+        lines.append("\n## Occlusion study (paper Table 7 layout)\n")
+        lines.append(
+            "A black block of 1/3 of the crop (full width at the top or bottom, full height at "
+            "the left or right, the central ninth for centre) blanks the input.\n\n"
+        )
+        rows = []
+        for name, values in occlusion.items():
+            rows.append(
+                [
+                    name,
+                    format_value(values.get("chamfer_x1000")),
+                    format_value(values.get("acc_10deg10cm"), "pct"),
+                ]
+            )
+        lines.append(markdown_table(["occlusion", "Chamfer x1000", "10deg10cm"], rows))
+    if figures:
+        lines.append("\n## Figures\n")
+        captions = {
+            "qualitative": "Input crop | ground-truth shape, ground-truth rotation | predicted "
+            "shape, predicted rotation (viewed along the optical axis; NOCS colours)",
+            "overlays": "Predicted posed cloud, its 3-D box and axes projected on the input crop",
+            "curves": "Training curves (from the run's metrics.csv)",
+        }
+        for key, rel in figures.items():
+            lines.append(f"\n**{captions.get(key, key)}**\n\n![{key}]({rel})\n")
+    path = out_dir / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# Entry point
+
+
+def _figure_items(records: Sequence[Mapping[str, Any]], count: int) -> list[Mapping[str, Any]]:
+    """Up to ``count`` records with images, one per category first, then in order."""
+    with_image = [i for i, r in enumerate(records) if "image" in r]
+    chosen, seen = [], set()
+    for i in with_image:
+        if records[i]["category"] not in seen:
+            chosen.append(i)
+            seen.add(records[i]["category"])
+    for i in with_image:
+        if len(chosen) >= count:
+            break
+        if i not in chosen:
+            chosen.append(i)
+    return [records[i] for i in chosen[:count]]
+
+
+def evaluate(
+    checkpoint: str | Path,
+    data_root: str | Path,
+    split: str,
+    out_dir: str | Path,
+    *,
+    baseline_checkpoint: str | Path | None = None,
+    train_split: str | None = "camera_train",
+    occlusion: bool = True,
+    max_samples: int | None = None,
+    batch_size: int = 32,
+    num_workers: int = 0,
+    device: str = "cpu",
+    metrics_csv: str | Path | None = None,
+    figures: bool = True,
+    progress: bool = True,
+) -> dict:
+    """Evaluate ``checkpoint`` on ``split`` of ``data_root``; writes into ``out_dir``.
+
+    Files: ``metrics.json``, ``report.md``, ``results/*.pkl`` (official-style per-image results),
+    ``figures/{qualitative,overlays,curves}.png``. Returns the metrics dict.
+    """
+    from glissando.train import _subset, build_dataset, load_checkpoint_model
+
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model, hparams = load_checkpoint_model(checkpoint)
+    data_cfg = dict(hparams["train"]["data"])
+    data_cfg["root"] = str(data_root)
+    data_cfg["occlusion"] = None
+    data_cfg["augment"] = False
+    data_cfg["hierarchy_in_workers"] = False
+    model_config = model.config if hasattr(model, "config") else None
+    categories = list(hparams.get("categories") or [])
+
+    def load(split_name: str, occ: str | None = None):
+        cfg = dict(data_cfg, occlusion=occ)
+        dataset = build_dataset(cfg, split_name, model_config, training=False)
+        return _subset(dataset, max_samples, 1234)
+
+    def say(text: str):
+        if progress:
+            print(text, flush=True)
+
+    dataset = load(split)
+    if len(dataset) == 0:
+        raise UserError(f"split {split!r} under {data_root}: no objects to evaluate")
+    say(f"evaluate: {len(dataset)} objects of {split} ({data_root})")
+    records, skipped = predict_dataset(
+        model, dataset, batch_size, num_workers, device, keep_images=64, progress=False
+    )
+    object_metrics(records)
+    present = sorted(
+        {r["category"] for r in records},
+        key=lambda c: (categories.index(c) if c in categories else len(categories), c),
+    )
+    methods: dict[str, Mapping] = {"Glissando-Net": aggregate(records, present)}
+    maps: dict[str, Mapping | None] = {}
+    results = image_results(records)
+    write_results_pickles(results, out_dir / "results", split)
+    maps["Glissando-Net"] = nocs_map_metrics(results)
+    maps["Glissando-Net (GT scale)"] = nocs_map_metrics(image_results(records, gt_scale=True))
+
+    if baseline_checkpoint is not None:
+        say(f"evaluate: baseline checkpoint {baseline_checkpoint}")
+        other, other_hparams = load_checkpoint_model(baseline_checkpoint)
+        other_records, _ = predict_dataset(other, dataset, batch_size, num_workers, device)
+        object_metrics(other_records)
+        label = "baseline: " + str(
+            other_hparams["train"].get("name", Path(baseline_checkpoint).stem)
+        )
+        methods[label] = aggregate(other_records, present)
+        maps[label] = nocs_map_metrics(image_results(other_records))
+
+    if train_split:
+        say(f"evaluate: fitting the category-mean baseline on {train_split}")
+        try:
+            train_set = build_dataset(data_cfg, train_split, model_config, training=False)
+        except UserError as err:
+            say(f"evaluate: no category-mean baseline ({err})")
+            train_set = None
+        if train_set is not None and len(train_set):
+            mean = CategoryMeanBaseline().fit(train_set, max_samples=600)
+            H, W = records[0]["image"].shape[-2:] if "image" in records[0] else (0, 0)
+            mean_records = baseline_records(mean, records, (int(W), int(H)))
+            object_metrics(mean_records)
+            methods["category mean (medoid shape, mean pose)"] = aggregate(mean_records, present)
+            maps["category mean (medoid shape, mean pose)"] = nocs_map_metrics(
+                image_results(mean_records)
+            )
+
+    occlusion_rows: dict[str, Mapping] = {}
+    if occlusion:
+        occlusion_rows["none"] = methods["Glissando-Net"]["overall"]
+        for where in OCCLUSIONS:
+            say(f"evaluate: occlusion {where}")
+            occluded, _ = predict_dataset(
+                model, load(split, where), batch_size, num_workers, device
+            )
+            object_metrics(occluded)
+            occlusion_rows[where] = aggregate(occluded, present)["overall"]
+        occluded_values = [occlusion_rows[w] for w in OCCLUSIONS]
+        occlusion_rows["average over occlusions"] = {
+            k: float(np.mean([v[k] for v in occluded_values if k in v]))
+            for k in ("chamfer_x1000", "acc_10deg10cm")
+            if any(k in v for v in occluded_values)
+        }
+
+    figure_paths: dict[str, str] = {}
+    if figures:
+        from glissando import report
+
+        say("evaluate: figures")
+        items = _figure_items(records, 6)
+        if items and all("points" in r for r in items):
+            report.qualitative_grid(
+                [
+                    {
+                        "image": r["image"],
+                        "gt_points": r["points"],
+                        "R_gt": r["R"],
+                        "pred_points": r["pred_points"],
+                        "R_pred": r["R_pred"],
+                        "label": f"{r['category']} ({r['chamfer_x1000']:.2f}, "
+                        f"{r['rot_err_deg']:.0f} deg)",
+                    }
+                    for r in items
+                ],
+                out_dir / "figures" / "qualitative.png",
+            )
+            figure_paths["qualitative"] = "figures/qualitative.png"
+        overlay_items = _figure_items(records, 8)
+        if overlay_items:
+            report.overlay_grid(
+                [
+                    {
+                        "image": r["image"],
+                        "K_crop": r["K_crop"],
+                        "R": r["R_pred"],
+                        "t": r["t_pred"],
+                        "s": r["s_pred"],
+                        "points": r["pred_points"],
+                        "label": f"{r['category']}: {r['rot_err_deg']:.0f} deg, "
+                        f"{r['trans_err_cm']:.1f} cm",
+                    }
+                    for r in overlay_items
+                ],
+                out_dir / "figures" / "overlays.png",
+            )
+            figure_paths["overlays"] = "figures/overlays.png"
+        if metrics_csv is None:
+            candidate = Path(checkpoint).resolve().parent.parent / "metrics.csv"
+            metrics_csv = candidate if candidate.is_file() else None
+        if metrics_csv is not None and Path(metrics_csv).is_file():
+            report.training_curves(metrics_csv, out_dir / "figures" / "curves.png")
+            figure_paths["curves"] = "figures/curves.png"
+
+    summary = {
+        "checkpoint": str(checkpoint),
+        "data": str(data_root),
+        "split": split,
+        "objects": len(records),
+        "skipped": skipped,
+        "seconds": time.perf_counter() - start,
+    }
+    metrics_out = {
+        "summary": summary,
+        "conventions": {
+            "chamfer_x1000": "squared NN distances, mean per direction, two directions summed, "
+            "canonical NOCS-normalised shapes, x1000",
+            "overall": "mean over categories",
+            "rotation": "symmetric categories and hidden-handle mugs: angle between y axes",
+            "gt_scale": "APP and mAP recomputed with the ground-truth scale",
+        },
+        "methods": methods,
+        "nocs_map": maps,
+        "occlusion": occlusion_rows or None,
+        "figures": figure_paths,
+    }
+    metrics_out = _plain(metrics_out)
+    (out_dir / "metrics.json").write_text(json.dumps(metrics_out, indent=2))
+    write_report(out_dir, summary, methods, present, maps, occlusion_rows or None, figure_paths)
+    say(f"evaluate: wrote {out_dir / 'report.md'} and {out_dir / 'metrics.json'}")
+    return metrics_out

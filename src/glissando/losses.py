@@ -1,0 +1,272 @@
+"""Training losses of Glissando-Net (DESIGN section 3, paper eq. 6).
+
+``L = w_shape * L_shape + w_kld * L_kld + w_pose * L_per_point + w_scale * L_scale``
+
+* ``L_shape``: EMD (default; :func:`glissando.ops.emd` with its fast method) or Chamfer
+  (:func:`glissando.ops.chamfer_distance`: squared nearest-neighbour distances, mean per direction,
+  summed) between the predicted and the ground-truth canonical clouds (NOCS frame, diagonal 1).
+* ``L_kld``: KL divergence of ``N(mu, sigma^2)`` to ``N(0, I)``, **averaged** over the batch and
+  the latent dimensions (so that the paper's weight of 100 does not grow with the latent size).
+* ``L_per_point`` (metres): ``mean_x || (s_hat R_hat x + t_hat) - (s R x + t) ||_2`` over the
+  ground-truth canonical points ``x``. For objects flagged ``symmetric`` (about canonical +y) the
+  ground-truth rotation is first canonicalised (FORMATS 1.6,
+  :func:`canonicalize_symmetric_rotation`): the target of a symmetric object is the one rotation
+  of its equivalence class with ``R02 = R20`` and ``R00 + R22 >= 0``, a function of the symmetry
+  axis alone, so the pose head is never asked to guess an unobservable spin. We chose this over a
+  symmetry-aware minimum because it gives a unique, smooth target (the minimum over sampled spins
+  is quantised and its gradient switches between spins).
+* ``L_scale``: ``|log s_hat - log s|``, for the scale head (ours; the paper has none).
+
+Every term is returned per sample ``(B,)`` and as the batch mean, so callers can log and weight
+them separately. All terms are computed in float32 (also under autocast).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import torch
+
+#: Shape-loss choices of ``LossConfig.shape``.
+SHAPE_LOSSES = ("emd", "chamfer", "none")
+#: ``LossConfig.pose_form``: "coupled" = the paper's per-point loss on the full predicted pose;
+#: "decoupled" = rotation and translation terms separated (see :func:`decoupled_pose_loss`).
+POSE_FORMS = ("coupled", "decoupled")
+#: Symmetry handling choices of ``LossConfig.symmetry``.
+SYMMETRY_MODES = ("canonicalize", "none")
+
+
+@dataclasses.dataclass
+class LossConfig:
+    """Weights and switches of :func:`glissando_loss` (the ``loss:`` section of a config)."""
+
+    shape: str = "emd"
+    emd_method: str = "auction"
+    w_shape: float = 1.0
+    w_kld: float = 100.0
+    w_pose: float = 100.0
+    w_scale: float = 10.0
+    symmetry: str = "canonicalize"
+    pose_form: str = "coupled"
+
+    def __post_init__(self):
+        if self.pose_form not in POSE_FORMS:
+            raise ValueError(f"loss.pose_form must be one of {POSE_FORMS}, got {self.pose_form!r}")
+        if self.shape not in SHAPE_LOSSES:
+            raise ValueError(f"loss.shape must be one of {SHAPE_LOSSES}, got {self.shape!r}")
+        if self.symmetry not in SYMMETRY_MODES:
+            raise ValueError(
+                f"loss.symmetry must be one of {SYMMETRY_MODES}, got {self.symmetry!r}"
+            )
+        for name in ("w_shape", "w_kld", "w_pose", "w_scale"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"loss.{name} must be a finite number >= 0, got {value!r}")
+
+
+def _ry(phi: torch.Tensor) -> torch.Tensor:
+    """Rotations about +y by angles ``phi (...)`` radians -> ``(..., 3, 3)`` (FORMATS 1.6)."""
+    c, s = torch.cos(phi), torch.sin(phi)
+    zero, one = torch.zeros_like(phi), torch.ones_like(phi)
+    rows = [
+        torch.stack([c, zero, s], dim=-1),
+        torch.stack([zero, one, zero], dim=-1),
+        torch.stack([-s, zero, c], dim=-1),
+    ]
+    return torch.stack(rows, dim=-2)
+
+
+def canonicalize_symmetric_rotation(R: torch.Tensor) -> torch.Tensor:
+    """FORMATS 1.6: ``R @ Ry(-phi)``, ``phi = atan2(R02 - R20, R00 + R22)``, for ``R (..., 3, 3)``.
+
+    The symmetry axis ``R @ [0, 1, 0]`` is unchanged; afterwards ``R02 = R20`` and
+    ``R00 + R22 >= 0``. Uses :func:`glissando.geometry.canonicalize_symmetric_rotation` when that
+    module provides it (the project's one implementation) and this formula otherwise.
+    """
+    try:
+        from glissando.geometry import canonicalize_symmetric_rotation as geometry_version
+    except ImportError:
+        geometry_version = None
+    if geometry_version is not None:
+        return geometry_version(R)
+    phi = torch.atan2(R[..., 0, 2] - R[..., 2, 0], R[..., 0, 0] + R[..., 2, 2])
+    return R @ _ry(-phi)
+
+
+def target_rotation(R: torch.Tensor, symmetric: torch.Tensor | None, mode: str) -> torch.Tensor:
+    """The rotation the pose head is trained towards: ``R (B,3,3)``, ``symmetric (B,)`` bool."""
+    if mode == "none" or symmetric is None:
+        return R
+    symmetric = torch.as_tensor(symmetric, dtype=torch.bool, device=R.device)
+    if not bool(symmetric.any()):
+        return R
+    canonical = canonicalize_symmetric_rotation(R)
+    return torch.where(symmetric[:, None, None], canonical, R)
+
+
+def per_point_pose_loss(
+    points: torch.Tensor,
+    R_pred: torch.Tensor,
+    t_pred: torch.Tensor,
+    s_pred: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    s_gt: torch.Tensor,
+) -> torch.Tensor:
+    """Per-point L2 pose loss, metres: ``(B,)``.
+
+    Args:
+        points: ``(B, N, 3)`` ground-truth canonical points (NOCS frame).
+        R_pred, R_gt: ``(B, 3, 3)`` rotations canonical -> camera.
+        t_pred, t_gt: ``(B, 3)`` translations in metres.
+        s_pred, s_gt: ``(B,)`` scales (metric bbox diagonal) in metres.
+
+    Returns:
+        ``mean_n || (s_pred R_pred x_n + t_pred) - (s_gt R_gt x_n + t_gt) ||_2`` per sample. The
+        norm is not squared (as in the paper), so its gradient is bounded; a tiny epsilon inside the
+        square root keeps the gradient finite where both clouds coincide.
+    """
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
+    B = points.shape[0]
+    for name, value, shape in (
+        ("R_pred", R_pred, (B, 3, 3)),
+        ("R_gt", R_gt, (B, 3, 3)),
+        ("t_pred", t_pred, (B, 3)),
+        ("t_gt", t_gt, (B, 3)),
+        ("s_pred", s_pred, (B,)),
+        ("s_gt", s_gt, (B,)),
+    ):
+        if tuple(value.shape) != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {tuple(value.shape)}")
+    posed_pred = s_pred[:, None, None] * points @ R_pred.transpose(1, 2) + t_pred[:, None, :]
+    posed_gt = s_gt[:, None, None] * points @ R_gt.transpose(1, 2) + t_gt[:, None, :]
+    squared = (posed_pred - posed_gt).pow(2).sum(dim=-1)
+    return torch.sqrt(squared + 1e-12).mean(dim=-1)
+
+
+def per_point_pose_loss_naive(points, R_pred, t_pred, s_pred, R_gt, t_gt, s_gt) -> torch.Tensor:
+    """Loop twin of :func:`per_point_pose_loss` (one point at a time), for tests."""
+    losses = []
+    for b in range(points.shape[0]):
+        total = points.new_zeros(())
+        for x in points[b]:
+            a = s_pred[b] * (R_pred[b] @ x) + t_pred[b]
+            c = s_gt[b] * (R_gt[b] @ x) + t_gt[b]
+            total = total + torch.sqrt(((a - c) ** 2).sum() + 1e-12)
+        losses.append(total / points.shape[1])
+    return torch.stack(losses)
+
+
+def decoupled_pose_loss(points, R_pred, t_pred, R_gt, t_gt, s_gt) -> torch.Tensor:
+    """Per-point loss with rotation and translation separated, metres: ``(B,)``.
+
+    ``mean_n || s (R_pred - R_gt) x_n || + || t_pred - t_gt ||``: equal to
+    :func:`per_point_pose_loss` when the translation and scale are right, but the rotation's
+    gradient no longer vanishes while the translation is far off. (With the coupled form, a
+    translation error larger than the object makes every point's error direction nearly the
+    same, and since the canonical points are centred the rotation gradient averages to ~0; in a
+    single crop the depth error from the unobservable metric size is such an error.) The scale is
+    then supervised by the log-scale term alone.
+    """
+    rotation = per_point_pose_loss(points, R_pred, t_gt, s_gt, R_gt, t_gt, s_gt)
+    translation = torch.sqrt((t_pred - t_gt).pow(2).sum(dim=-1) + 1e-12)
+    return rotation + translation
+
+
+def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu, exp(logvar)) || N(0, I)) averaged over latent dimensions: ``(B,)``.
+
+    ``mu``, ``logvar``: ``(B, D)``. Per dimension ``0.5 (mu^2 + exp(logvar) - 1 - logvar)``.
+    """
+    if mu.shape != logvar.shape or mu.ndim != 2:
+        raise ValueError(
+            f"mu and logvar must both be (B, D), got {tuple(mu.shape)} and {tuple(logvar.shape)}"
+        )
+    return 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).mean(dim=-1)
+
+
+def log_scale_loss(s_pred: torch.Tensor, s_gt: torch.Tensor) -> torch.Tensor:
+    """``|log s_pred - log s_gt|`` per sample, ``(B,)``; scales in metres, > 0."""
+    return (torch.log(s_pred.clamp_min(1e-8)) - torch.log(s_gt.clamp_min(1e-8))).abs()
+
+
+def shape_loss(pred: torch.Tensor, gt: torch.Tensor, kind: str, emd_method: str) -> torch.Tensor:
+    """Shape loss between canonical clouds ``pred (B,N,3)`` and ``gt (B,M,3)``: ``(B,)``.
+
+    ``kind="emd"``: mean matched Euclidean distance (needs ``N == M``); ``"chamfer"``: squared NN
+    distances, mean per direction, summed.
+    """
+    from glissando import ops
+
+    if kind == "emd":
+        if pred.shape[1] != gt.shape[1]:
+            raise ValueError(
+                f"EMD needs as many predicted as ground-truth points, got {pred.shape[1]} and "
+                f"{gt.shape[1]}: set data.num_points to the model's num_points or use "
+                "loss.shape=chamfer"
+            )
+        return ops.emd(pred, gt, method=emd_method)
+    if kind == "chamfer":
+        return ops.chamfer_distance(pred, gt)
+    raise ValueError(f"unknown shape loss {kind!r}; expected one of {SHAPE_LOSSES}")
+
+
+def glissando_loss(
+    output: Any, batch: dict[str, Any], config: LossConfig
+) -> dict[str, torch.Tensor]:
+    """The weighted training loss and its terms for one batch.
+
+    Args:
+        output: a :class:`glissando.model.GlissandoOutput` (``points (B,N,3)``, ``rotation
+            (B,3,3)``, ``translation (B,3)`` m, ``scale (B,)`` m, ``mu``/``logvar`` ``(B,D)`` or
+            None).
+        batch: a collated batch (docs/internals.md): ``points`` (canonical GT, optional when the
+            shape loss is off and ``pose_points`` is given), ``R``, ``t``, ``s``, ``symmetric``.
+        config: weights and switches.
+
+    Returns:
+        dict of scalar tensors: ``loss`` (weighted total), ``shape``, ``kld``, ``pose`` (metres),
+        ``scale`` (log units); each term is the batch mean, unweighted.
+    """
+    pred_points = output.points.float()
+    R_pred = output.rotation.float()
+    t_pred = output.translation.float()
+    s_pred = output.scale.float()
+    R_gt = batch["R"].float()
+    t_gt = batch["t"].float()
+    s_gt = batch["s"].float().reshape(-1)
+    gt_points = batch.get("points")
+    if gt_points is None:
+        gt_points = batch.get("pose_points")
+    if gt_points is None:
+        raise ValueError("batch has no 'points' (canonical ground-truth cloud) for the pose loss")
+    gt_points = gt_points.float()
+
+    zero = pred_points.new_zeros(())
+    terms: dict[str, torch.Tensor] = {}
+    if config.shape != "none" and config.w_shape > 0:
+        terms["shape"] = shape_loss(pred_points, gt_points, config.shape, config.emd_method).mean()
+    else:
+        terms["shape"] = zero
+    if output.mu is not None and output.logvar is not None:
+        terms["kld"] = kl_divergence(output.mu.float(), output.logvar.float()).mean()
+    else:
+        terms["kld"] = zero
+    R_target = target_rotation(R_gt, batch.get("symmetric"), config.symmetry)
+    if config.pose_form == "decoupled":
+        terms["pose"] = decoupled_pose_loss(gt_points, R_pred, t_pred, R_target, t_gt, s_gt).mean()
+    else:
+        terms["pose"] = per_point_pose_loss(
+            gt_points, R_pred, t_pred, s_pred, R_target, t_gt, s_gt
+        ).mean()
+    terms["scale"] = log_scale_loss(s_pred, s_gt).mean()
+    total = (
+        config.w_shape * terms["shape"]
+        + config.w_kld * terms["kld"]
+        + config.w_pose * terms["pose"]
+        + config.w_scale * terms["scale"]
+    )
+    return {"loss": total, **terms}
