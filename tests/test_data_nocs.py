@@ -10,6 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
+from _crop_checks import mask_hit_fraction
 from glissando import geometry
 from glissando.data import nocs
 from glissando.data.fixtures import render_boxes, write_nocs_fixture
@@ -72,17 +73,8 @@ def test_crops_project_the_cloud_onto_the_mask(fixture_root, tmp_path):
                 continue  # occluded by another box: not a clean check
             assert sample["image"].shape == (3, 128, 128) and sample["image"].dtype == torch.float32
             assert sample["points"].shape == (512, 3)
-            x = geometry.transform_points(
-                sample["points"].numpy().astype(np.float64),
-                sample["R"].numpy(),
-                sample["t"].numpy(),
-                float(sample["s"]),
-            )
-            uv = np.rint(geometry.project_points(x, sample["K_crop"].numpy())).astype(int)
-            inside = (uv >= 0).all(1) & (uv < 128).all(1)
-            hits = np.zeros(len(uv), bool)
-            hits[inside] = sample["mask"].numpy()[uv[inside, 1], uv[inside, 0]] > 0
-            assert hits.mean() >= 0.9, (record["image"], record["instance_id"], hits.mean())
+            hits = mask_hit_fraction(sample, sample["points"].numpy().astype(np.float64))
+            assert hits >= 0.9, (record["image"], record["instance_id"], hits)
 
 
 def test_windowed_crop_equals_full_frame_crop(fixture_root):

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image, ImageDraw
 
 from glissando import geometry
-from glissando.data.fixtures import box_vertices, random_rotation, write_obj
+from glissando.data.fixtures import BOX_FACES, box_vertices, random_rotation, write_obj
 from glissando.data.pix3d import Pix3DDataset, index_pix3d
 
 W, H = 480, 360
@@ -37,23 +37,7 @@ def _model():
         (-shift / scale, extents / 2 / scale),
         ((block_centre - shift) / scale, block_half / scale),
     ]
-    faces = np.array(
-        [
-            [0, 1, 3],
-            [0, 3, 2],
-            [4, 6, 7],
-            [4, 7, 5],
-            [0, 4, 5],
-            [0, 5, 1],
-            [2, 3, 7],
-            [2, 7, 6],
-            [0, 2, 6],
-            [0, 6, 4],
-            [1, 5, 7],
-            [1, 7, 3],
-        ]
-    )
-    return vertices, np.concatenate([faces, faces + 8]), boxes
+    return vertices, np.concatenate([BOX_FACES, BOX_FACES + 8]), boxes
 
 
 def _on_boxes(points, boxes, frame):

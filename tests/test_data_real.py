@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from _crop_checks import mask_hit_fraction
 from glissando import geometry
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "nocs-samples"
@@ -85,17 +86,8 @@ def test_crops_project_onto_masks_and_missing_meshes_are_counted(tmp_path):
         assert dataset.summary()["dropped"]["mesh missing (points requested)"] == missing
         for i in range(len(dataset)):
             sample = dataset[i]
-            x = geometry.transform_points(
-                sample["points"].numpy(),
-                sample["R"].numpy(),
-                sample["t"].numpy(),
-                float(sample["s"]),
-            )
-            uv = np.rint(geometry.project_points(x, sample["K_crop"].numpy())).astype(int)
-            inside = (uv >= 0).all(1) & (uv < 128).all(1)
-            hits = np.zeros(len(uv), bool)
-            hits[inside] = sample["mask"].numpy()[uv[inside, 1], uv[inside, 0]] > 0
-            assert hits.mean() >= 0.9, (split, sample["category"], hits.mean())
+            hits = mask_hit_fraction(sample, sample["points"].numpy())
+            assert hits >= 0.9, (split, sample["category"], hits)
 
 
 def test_doctor_json_on_real_samples(tmp_path, capsys):

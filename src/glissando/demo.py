@@ -26,7 +26,7 @@ from glissando.errors import UserError
 
 #: Synthetic dataset of the demo (keyword arguments of generate_dataset that it accepts).
 DEMO_DATA = {
-    "scenes_train": 100,
+    "scenes_train": 200,
     "scenes_val": 6,
     "scenes_test": 12,
     "images_per_scene": 4,

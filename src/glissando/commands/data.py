@@ -97,16 +97,7 @@ def _check_nocs(args) -> dict:
             if not record["model_exists"]:
                 missing_models.add(record["model"])
             report["instances"].append(
-                {
-                    "image": record["image"],
-                    "instance_id": record["instance_id"],
-                    "category": record["category"],
-                    "model": record["model"],
-                    "R": record["R"],
-                    "t": record["t"],
-                    "s": record["s"],
-                    "K": record["K"],
-                }
+                _instance_entry(record, record["image"], record["instance_id"], record["model"])
             )
         report["problems"].extend(index["problems"])
         report["problems"].extend(
@@ -126,52 +117,43 @@ def _check_pix3d(args) -> dict:
         index = index_pix3d(args.root, args.split)
     except SampleError as err:
         raise UserError(str(err)) from err
-    counts: dict[str, int] = {}
-    instances = []
-    for record in index["instances"]:
-        counts[record["category"]] = counts.get(record["category"], 0) + 1
-        image = record["image"]
-        instances.append(
-            {
-                "image": image,
-                "instance_id": 0,
-                "category": record["category"],
-                "model": record["model"],
-                "R": record["R"],
-                "t": record["t"],
-                "s": record["s"],
-                "K": record["K"],
-            }
-        )
-    split = args.split or "all"
-    return {
-        "instances": instances,
-        "problems": index["problems"],
-        "counts": {split: counts},
-        "dropped": {split: index["dropped"]},
-    }
+    return _single_split_report(args, index, lambda record: (record["image"], 0, record["model"]))
 
 
 def _check_objectron(args) -> dict:
     from glissando.data.objectron import index_objectron
 
     index = index_objectron(args.root, args.split)
+    return _single_split_report(
+        args,
+        index,
+        lambda record: (f"{record['file']}@{record['offset']}", record["instance"], None),
+    )
+
+
+def _instance_entry(record: dict, image: str, instance_id, model: str | None) -> dict:
+    """One entry of the report's ``instances``: the given identification, then the category and
+    the pose of the index ``record``."""
+    return {
+        "image": image,
+        "instance_id": instance_id,
+        "category": record["category"],
+        "model": model,
+        "R": record["R"],
+        "t": record["t"],
+        "s": record["s"],
+        "K": record["K"],
+    }
+
+
+def _single_split_report(args, index: dict, identify) -> dict:
+    """The report of a dataset indexed as one split (Pix3D, Objectron), named ``args.split`` or
+    ``"all"``; ``identify(record)`` gives the ``(image, instance_id, model)`` of a record."""
     counts: dict[str, int] = {}
     instances = []
     for record in index["instances"]:
         counts[record["category"]] = counts.get(record["category"], 0) + 1
-        instances.append(
-            {
-                "image": f"{record['file']}@{record['offset']}",
-                "instance_id": record["instance"],
-                "category": record["category"],
-                "model": None,
-                "R": record["R"],
-                "t": record["t"],
-                "s": record["s"],
-                "K": record["K"],
-            }
-        )
+        instances.append(_instance_entry(record, *identify(record)))
     split = args.split or "all"
     return {
         "instances": instances,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from glissando.commands import add_set_argument
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -17,15 +19,7 @@ def register(subparsers) -> None:
     parser.add_argument(
         "--config", default=None, help="training config (default configs/demo.yaml)"
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        nargs="+",
-        action="extend",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override training config values",
-    )
+    add_set_argument(parser, help="override training config values")
     parser.add_argument("--force", action="store_true", help="redo every stage")
     parser.set_defaults(func=run)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from glissando.commands import add_set_argument
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -17,14 +19,8 @@ def register(subparsers) -> None:
     )
     parser.add_argument("config", nargs="?", help="YAML config file (omit with --resume)")
     parser.add_argument("--out", default=None, help="run directory (default runs/<config name>)")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        nargs="+",
-        action="extend",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override config values, e.g. --set trainer.max_epochs=3 model.latent_dim=64",
+    add_set_argument(
+        parser, help="override config values, e.g. --set trainer.max_epochs=3 model.latent_dim=64"
     )
     parser.add_argument(
         "--resume",

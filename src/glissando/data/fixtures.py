@@ -25,17 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from glissando.data.schema import NOCS_CATEGORIES
+from glissando.data.schema import NOCS_CATEGORIES, SYNSETS
 
-SYNSETS = {
-    "bottle": "02876657",
-    "bowl": "02880940",
-    "camera": "02942699",
-    "can": "02946921",
-    "laptop": "03642806",
-    "mug": "03797390",
-}
-_BOX_FACES = np.array(
+#: The 12 triangles ``(12, 3)`` of a box over the corners of :func:`box_vertices`.
+BOX_FACES = np.array(
     [
         [0, 1, 3],
         [0, 3, 2],
@@ -59,7 +52,7 @@ def box_vertices(extents: np.ndarray) -> np.ndarray:
     return signs * np.asarray(extents, float) / 2
 
 
-def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray = _BOX_FACES) -> None:
+def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray = BOX_FACES) -> None:
     """Write a triangle mesh as a Wavefront OBJ (1-based indices)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in vertices]

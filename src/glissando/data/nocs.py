@@ -61,7 +61,12 @@ from glissando.data.io import (
     read_vector_file,
 )
 from glissando.data.meshes import cache_dir, cached_canonical_points
-from glissando.data.schema import NOCS_CATEGORIES, SYMMETRIC_CATEGORIES, SampleError
+from glissando.data.schema import (
+    NOCS_CATEGORIES,
+    SYMMETRIC_CATEGORIES,
+    SampleError,
+    raise_first_problem,
+)
 
 CAMERA_K = np.array([[577.5, 0.0, 319.5], [0.0, 577.5, 239.5], [0.0, 0.0, 1.0]])
 REAL_K = np.array([[591.0125, 0.0, 322.525], [0.0, 590.16775, 244.11084], [0.0, 0.0, 1.0]])
@@ -572,9 +577,8 @@ def build_index(
             tmp = path.with_suffix(f".{os.getpid()}.tmp")
             tmp.write_text(json.dumps(index))
             os.replace(tmp, path)
-    if strict and index["problems"]:
-        first = index["problems"][0]
-        raise SampleError(f"{root / first['file']}: {first['reason']}")
+    if strict:
+        raise_first_problem(root, index["problems"])
     return index
 
 
@@ -796,11 +800,7 @@ class NOCSDataset(_TorchDataset):
             occlude(image, visible, self.occlusion)
         K_crop = geometry.crop_intrinsics(np.asarray(record["K"]), crop_box, size)
         sample: dict[str, Any] = {
-            "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
-            "K_crop": torch.from_numpy(K_crop.astype(np.float32)),
-            "R": torch.tensor(record["R"], dtype=torch.float32),
-            "t": torch.tensor(record["t"], dtype=torch.float32),
-            "s": torch.tensor(record["s"], dtype=torch.float32),
+            **crop_and_pose_tensors(image, K_crop, record),
             "category": record["category"],
             "category_id": int(record["class_id"]),
             "instance_id": record["model_key"],
@@ -833,6 +833,21 @@ def _color_window_to_crop(window: np.ndarray, shifted: np.ndarray, size, path: s
         window = np.repeat(window[:, :, None], 3, axis=2)
     window = window[:, :, :3].astype(np.float32)
     return geometry.crop_and_resize(window, shifted, size) * np.float32(1.0 / 255.0)
+
+
+def crop_and_pose_tensors(image: np.ndarray, K_crop: np.ndarray, record: dict) -> dict[str, Any]:
+    """The ``image``, ``K_crop``, ``R``, ``t`` and ``s`` entries of a sample, float32 tensors:
+    the ``(H, W, 3)`` crop as ``(3, H, W)``, the pose from the index ``record``.
+    """
+    import torch
+
+    return {
+        "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
+        "K_crop": torch.from_numpy(K_crop.astype(np.float32)),
+        "R": torch.tensor(record["R"], dtype=torch.float32),
+        "t": torch.tensor(record["t"], dtype=torch.float32),
+        "s": torch.tensor(record["s"], dtype=torch.float32),
+    }
 
 
 def crop_and_resize_u8(color: np.ndarray, box: np.ndarray, size: tuple[int, int]) -> np.ndarray:

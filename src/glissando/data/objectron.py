@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from glissando.data.schema import SampleError
+from glissando.data.schema import SampleError, raise_first_problem
 from glissando.data.tfrecord import (
     RecordError,
     iter_tfrecord,
@@ -293,9 +293,8 @@ class ObjectronDataset(_TorchDataset):
     ):
         self.root = Path(root)
         index = index_objectron(root, split)
-        if strict and index["problems"]:
-            first = index["problems"][0]
-            raise SampleError(f"{self.root / first['file']}: {first['reason']}")
+        if strict:
+            raise_first_problem(self.root, index["problems"])
         self.records = index["instances"]
         self.problems = index["problems"]
         self.image_size = int(image_size)

@@ -33,7 +33,7 @@ import numpy as np
 
 from glissando.data.io import read_color
 from glissando.data.meshes import cached_canonical_points
-from glissando.data.schema import SampleError
+from glissando.data.schema import SampleError, raise_first_problem
 
 PIX3D_CATEGORIES = ("bed", "bookcase", "chair", "desk", "misc", "sofa", "table", "tool", "wardrobe")
 #: Samples whose masks do not match the image (FORMATS 2): always skipped.
@@ -194,9 +194,8 @@ class Pix3DDataset(_TorchDataset):
     ):
         self.root = Path(root)
         index = index_pix3d(root, split_file)
-        if strict and index["problems"]:
-            first = index["problems"][0]
-            raise SampleError(f"{self.root / first['file']}: {first['reason']}")
+        if strict:
+            raise_first_problem(self.root, index["problems"])
         self.problems = index["problems"]
         self.dropped = Counter(index["dropped"])
         self.records = [
@@ -236,7 +235,12 @@ class Pix3DDataset(_TorchDataset):
 
         from glissando import geometry
         from glissando.data.crops import aspect_box
-        from glissando.data.nocs import crop_and_resize_mask, crop_and_resize_u8, point_hierarchy
+        from glissando.data.nocs import (
+            crop_and_pose_tensors,
+            crop_and_resize_mask,
+            crop_and_resize_u8,
+            point_hierarchy,
+        )
 
         record = self.records[index]
         color = read_color(self.root / record["image"])
@@ -254,11 +258,7 @@ class Pix3DDataset(_TorchDataset):
         visible = crop_and_resize_mask(mask, box, self.image_size)
         K_crop = geometry.crop_intrinsics(np.asarray(record["K"]), box, self.image_size)
         sample: dict[str, Any] = {
-            "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
-            "K_crop": torch.from_numpy(K_crop.astype(np.float32)),
-            "R": torch.tensor(record["R"], dtype=torch.float32),
-            "t": torch.tensor(record["t"], dtype=torch.float32),
-            "s": torch.tensor(record["s"], dtype=torch.float32),
+            **crop_and_pose_tensors(image, K_crop, record),
             "category": record["category"],
             "category_id": int(record["category_id"]),
             "instance_id": record["model"],

@@ -36,12 +36,22 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 #: NOCS categories in id order (id = index + 1; id 0 is background / distractor).
 NOCS_CATEGORIES = ("bottle", "bowl", "camera", "can", "laptop", "mug")
+#: ShapeNet synsets used by NOCS for each category (FORMATS 1).
+SYNSETS: dict[str, str] = {
+    "bottle": "02876657",
+    "bowl": "02880940",
+    "camera": "02942699",
+    "can": "02946921",
+    "laptop": "03642806",
+    "mug": "03797390",
+}
 #: Categories whose shape is symmetric about the canonical y axis (FORMATS 1.6 / 1.7).
 SYMMETRIC_CATEGORIES = frozenset({"bottle", "bowl", "can", "cup"})
 
@@ -55,6 +65,14 @@ class SampleError(RuntimeError):
 
     Raised by loaders and readers; long runs catch it, skip the sample and count the reason.
     """
+
+
+def raise_first_problem(root: Path, problems: Sequence[dict[str, str]]) -> None:
+    """Raise :class:`SampleError` for the first of an index's ``problems`` (if any), naming its
+    file (``problem["file"]`` is relative to ``root``)."""
+    if problems:
+        first = problems[0]
+        raise SampleError(f"{root / first['file']}: {first['reason']}")
 
 
 @dataclasses.dataclass(frozen=True)

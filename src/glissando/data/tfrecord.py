@@ -123,33 +123,26 @@ def iter_tfrecord(path: str | os.PathLike, verify: bool = True) -> Iterator[tupl
             header = handle.read(12)
             if not header:
                 return
-            if len(header) < 12:
-                raise RecordError(f"{path}: truncated record header at byte {offset}")
-            (length,) = struct.unpack("<Q", header[:8])
-            (length_crc,) = struct.unpack("<I", header[8:])
-            if verify and masked_crc32c(header[:8]) != length_crc:
-                raise RecordError(f"{path}: length CRC mismatch at byte {offset}")
-            data = handle.read(length)
-            footer = handle.read(4)
-            if len(data) < length or len(footer) < 4:
-                raise RecordError(f"{path}: truncated record at byte {offset}")
-            if verify and masked_crc32c(data) != struct.unpack("<I", footer)[0]:
-                raise RecordError(f"{path}: data CRC mismatch in the record at byte {offset}")
-            yield offset, data
+            yield offset, _read_record(handle, header, path, offset, verify)
 
 
 def read_record_at(path: str | os.PathLike, offset: int, verify: bool = True) -> bytes:
     """The data of the single record starting at byte ``offset``."""
     with open(path, "rb") as handle:
         handle.seek(offset)
-        header = handle.read(12)
-        if len(header) < 12:
-            raise RecordError(f"{path}: truncated record header at byte {offset}")
-        (length,) = struct.unpack("<Q", header[:8])
-        if verify and masked_crc32c(header[:8]) != struct.unpack("<I", header[8:])[0]:
-            raise RecordError(f"{path}: length CRC mismatch at byte {offset}")
-        data = handle.read(length)
-        footer = handle.read(4)
+        return _read_record(handle, handle.read(12), path, offset, verify)
+
+
+def _read_record(handle, header: bytes, path, offset: int, verify: bool) -> bytes:
+    """The data of the record at byte ``offset`` whose 12-byte ``header`` was just read from
+    ``handle``; :class:`RecordError` on truncation or (``verify``) a CRC mismatch."""
+    if len(header) < 12:
+        raise RecordError(f"{path}: truncated record header at byte {offset}")
+    (length,) = struct.unpack("<Q", header[:8])
+    if verify and masked_crc32c(header[:8]) != struct.unpack("<I", header[8:])[0]:
+        raise RecordError(f"{path}: length CRC mismatch at byte {offset}")
+    data = handle.read(length)
+    footer = handle.read(4)
     if len(data) < length or len(footer) < 4:
         raise RecordError(f"{path}: truncated record at byte {offset}")
     if verify and masked_crc32c(data) != struct.unpack("<I", footer)[0]:

@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from glissando.data.schema import SYNSETS  # ShapeNet synset per category (FORMATS 1)
+
 __all__ = [
     "CATEGORIES",
     "CATEGORY_IDS",
@@ -49,15 +51,6 @@ __all__ = [
 #: NOCS category names in class-id order (class id = index + 1; 0 is background / distractor).
 CATEGORIES: tuple[str, ...] = ("bottle", "bowl", "camera", "can", "laptop", "mug")
 CATEGORY_IDS: dict[str, int] = {name: i + 1 for i, name in enumerate(CATEGORIES)}
-#: ShapeNet synsets used by NOCS for each category (FORMATS 1).
-SYNSETS: dict[str, str] = {
-    "bottle": "02876657",
-    "bowl": "02880940",
-    "camera": "02942699",
-    "can": "02946921",
-    "laptop": "03642806",
-    "mug": "03797390",
-}
 #: Synset written for procedural distractors (class id 0), NOCS's 'misc'.
 DISTRACTOR_SYNSET = "00000000"
 #: Dataset splits in a fixed order (their index enters the seeds).
