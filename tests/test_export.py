@@ -11,9 +11,10 @@ import torch
 pytest.importorskip("onnx", reason="ONNX export needs the [export] extra (onnx)")
 pytest.importorskip("onnxruntime", reason="ONNX tests need the [export] extra (onnxruntime)")
 
+from _tiny_model import perturbed_tiny_model
 from glissando.errors import UserError  # noqa: E402
 from glissando.export import ONNX_INPUTS, ONNX_OUTPUTS, export_onnx, onnx_session  # noqa: E402
-from glissando.model import GlissandoConfig, GlissandoNet  # noqa: E402
+from glissando.model import GlissandoNet  # noqa: E402
 from glissando.predict import Predictor  # noqa: E402
 from glissando.weights import save_pretrained, weights_config  # noqa: E402
 
@@ -22,14 +23,7 @@ CATEGORIES = ["bottle", "bowl", "camera", "can", "laptop", "mug"]
 
 @pytest.fixture(scope="module")
 def model() -> GlissandoNet:
-    torch.manual_seed(0)
-    # tiny() normalises groups of 2 channels, which amplifies float32 rounding (kernels then
-    # differ by up to ~1e-4); groups of >= 4 channels keep the comparisons ~40x inside 1e-4.
-    net = GlissandoNet(GlissandoConfig.tiny().replace(gn_min_group_channels=4)).eval()
-    with torch.no_grad():
-        for p in net.parameters():
-            p.add_(0.01 * torch.randn_like(p))
-    return net
+    return perturbed_tiny_model()
 
 
 @pytest.fixture(scope="module")

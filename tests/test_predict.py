@@ -10,9 +10,10 @@ import pytest
 import torch
 from PIL import Image
 
+from _tiny_model import perturbed_tiny_model
 from glissando import geometry
 from glissando.errors import UserError
-from glissando.model import GlissandoConfig, GlissandoNet
+from glissando.model import GlissandoNet
 from glissando.predict import (
     ObjectPrediction,
     Predictor,
@@ -28,16 +29,7 @@ K_FULL = np.array([[220.0, 0.0, 97.0], [0.0, 230.0, 71.0], [0.0, 0.0, 1.0]])
 
 @pytest.fixture(scope="module")
 def model() -> GlissandoNet:
-    # Slightly perturbed weights: outputs depend clearly on the input; larger perturbations make
-    # the network ill-conditioned (float32 rounding amplified ~100x).
-    torch.manual_seed(0)
-    # tiny() normalises groups of 2 channels, which amplifies float32 rounding (kernels then
-    # differ by up to ~1e-4); groups of >= 4 channels keep the comparisons ~40x inside 1e-4.
-    net = GlissandoNet(GlissandoConfig.tiny().replace(gn_min_group_channels=4)).eval()
-    with torch.no_grad():
-        for p in net.parameters():
-            p.add_(0.01 * torch.randn_like(p))
-    return net
+    return perturbed_tiny_model()
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,16 @@ def _matplotlib():
     return plt
 
 
+def _save_figure(plt, fig, path: str | Path) -> Path:
+    """Lay out ``fig``, write it as a PNG to ``path`` (creating folders), close it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 # --------------------------------------------------------------------------------------------------
 # Tables
 
@@ -154,12 +164,7 @@ def qualitative_grid(items: Sequence[Mapping[str, Any]], path: str | Path, title
                 ax3.set_title(name, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save_figure(plt, fig, path)
 
 
 def overlay_grid(
@@ -194,12 +199,7 @@ def overlay_grid(
         )
         ax.imshow(drawn)
         ax.set_title(item.get("label", ""), fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save_figure(plt, fig, path)
 
 
 #: Curves drawn by :func:`training_curves`: (panel title, metric names, log y axis).
@@ -259,9 +259,4 @@ def training_curves(metrics_csv: str | Path, path: str | Path) -> Path:
         else:
             ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save_figure(plt, fig, path)
