@@ -249,22 +249,30 @@ def check_intrinsics(K, name: str = "K") -> np.ndarray:
     return array
 
 
+def _read_mask_file(path: str | Path) -> np.ndarray:
+    """A mask image as a 2-D array: grey or label values as stored; an RGB(A) mask becomes 0/1
+    (any non-black colour is the object). Errors name the file."""
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: mask file not found")
+    try:
+        with Image.open(path) as pil:
+            pil.load()
+            array = np.asarray(pil)
+    except (OSError, SyntaxError, ValueError) as err:
+        raise UserError(f"{path}: cannot read mask ({err})") from err
+    if array.ndim == 3:
+        array = array[:, :, :3].any(axis=2).astype(np.uint8)
+    return array
+
+
 def _load_mask(mask, name: str) -> np.ndarray:
     from PIL import Image
 
     if isinstance(mask, str | Path):
-        path = Path(mask)
-        if not path.is_file():
-            raise UserError(f"{path}: mask file not found")
-        try:
-            with Image.open(path) as pil:
-                pil.load()
-                array = np.asarray(pil)
-        except (OSError, SyntaxError, ValueError) as err:
-            raise UserError(f"{path}: cannot read mask ({err})") from err
-        if array.ndim == 3:  # RGB(A) masks: any non-black colour is the object
-            array = array[:, :, :3].any(axis=2)
-        return array != 0
+        return _read_mask_file(mask) != 0
     if isinstance(mask, Image.Image):
         mask = np.asarray(mask)
     array = np.asarray(mask.detach().cpu() if hasattr(mask, "detach") else mask)
@@ -817,18 +825,7 @@ def masks_from_label_image(path: str | Path, image_hw: tuple[int, int]) -> list[
     """Masks of a mask image: 0 = background, each other value one object (a 0/255 or 0/1 mask
     is one object; RGB masks: any non-black pixel, one object). Ordered by value."""
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: mask file not found")
-    from PIL import Image
-
-    try:
-        with Image.open(path) as pil:
-            pil.load()
-            labels = np.asarray(pil)
-    except (OSError, SyntaxError, ValueError) as err:
-        raise UserError(f"{path}: cannot read mask ({err})") from err
-    if labels.ndim == 3:
-        labels = labels[:, :, :3].any(axis=2).astype(np.uint8)
+    labels = _read_mask_file(path)
     if labels.shape != tuple(image_hw):
         raise UserError(
             f"{path}: mask size {labels.shape[1]}x{labels.shape[0]} does not match the image "
