@@ -273,3 +273,44 @@ def test_ddp_two_cpu_processes_match_one_process_with_the_same_global_batch(tiny
     assert state["global_step"] == 1
     first_loss = read_metrics_csv(tmp_path / "one" / "metrics.csv")["train/loss"][0][1]
     assert abs(first_loss - loss_one) > 1e-3, (first_loss, loss_one)
+
+
+class _EpochRecorder:
+    """A dataset that returns (epoch, index): what a seeded augmentation would depend on."""
+
+    def __init__(self, size: int):
+        self.size, self.epoch = size, 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __getitem__(self, index: int):
+        return (self.epoch, index)
+
+
+def test_training_loader_changes_the_augmentation_epoch_in_persistent_workers():
+    from glissando.data.schema import SkipBadSamples
+    from glissando.train import EpochSampler, EpochTaggedDataset
+
+    inner = _EpochRecorder(6)
+    dataset = EpochTaggedDataset(
+        SkipBadSamples(torch.utils.data.ConcatDataset([torch.utils.data.Subset(inner, range(6))]))
+    )
+    sampler = EpochSampler(6, shuffle=True, seed=3, tag_epoch=True)
+    loader = torch.utils.data.DataLoader(
+        dataset, sampler=sampler, batch_size=None, num_workers=1, persistent_workers=True
+    )
+    seen = {}
+    for epoch in range(3):
+        sampler.set_epoch(epoch)
+        got = list(loader)
+        # Every sample is fetched with the current epoch, by the same (persistent) worker.
+        assert {e for e, _ in got} == {epoch}
+        assert sorted(i for _, i in got) == list(range(6))
+        seen[epoch] = [i for _, i in got]
+    assert seen[0] != seen[1] or seen[1] != seen[2]  # shuffled per epoch, as before
+    # Untagged (validation) loaders keep plain indices.
+    assert list(EpochSampler(4, shuffle=False, seed=0)) == [0, 1, 2, 3]

@@ -446,11 +446,24 @@ class EpochSampler:
     ``skip(epoch, n)`` makes the next iteration of that epoch start at its ``n``-th index, so a run
     resumed mid-epoch sees exactly the samples the killed run had not reached. ``len`` stays the
     full epoch length (Lightning counts the batches already done).
+
+    With ``tag_epoch`` it yields ``epoch * size + index`` instead of ``index``, for an
+    :class:`EpochTaggedDataset`: the augmentation of a sample then changes from epoch to epoch also
+    in persistent DataLoader workers, whose dataset copies never see the main process's epoch.
     """
 
-    def __init__(self, size: int, shuffle: bool, seed: int, rank: int = 0, world: int = 1):
+    def __init__(
+        self,
+        size: int,
+        shuffle: bool,
+        seed: int,
+        rank: int = 0,
+        world: int = 1,
+        tag_epoch: bool = False,
+    ):
         self.size, self.shuffle, self.seed = int(size), bool(shuffle), int(seed)
         self.rank, self.world = int(rank), int(world)
+        self.tag_epoch = bool(tag_epoch)
         self.epoch = 0
         self._skip_epoch, self._skip = -1, 0
 
@@ -476,10 +489,54 @@ class EpochSampler:
         order = self.indices()
         if self.epoch == self._skip_epoch:
             order = order[self._skip :]
+        if self.tag_epoch:
+            offset = self.epoch * self.size
+            order = [offset + i for i in order]
         return iter(order)
 
     def __len__(self) -> int:
         return -(-self.size // self.world)
+
+
+def set_dataset_epoch(dataset, epoch: int) -> None:
+    """Call ``set_epoch(epoch)`` on every dataset under ``dataset`` that has one (through
+    SkipBadSamples, Subset and ConcatDataset wrappers): the augmentation stream of the loaders."""
+    import torch
+
+    from glissando.data.schema import SkipBadSamples
+
+    if isinstance(dataset, SkipBadSamples | torch.utils.data.Subset):
+        set_dataset_epoch(dataset.dataset, epoch)
+    elif isinstance(dataset, torch.utils.data.ConcatDataset):
+        for part in dataset.datasets:
+            set_dataset_epoch(part, epoch)
+    elif callable(getattr(dataset, "set_epoch", None)):
+        dataset.set_epoch(epoch)
+
+
+class EpochTaggedDataset:
+    """Dataset wrapper for the keys of ``EpochSampler(tag_epoch=True)``: key ``epoch * n + i`` ->
+    ``dataset[i]`` after `set_dataset_epoch` (only when the epoch changed)."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+        self._epoch = None
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: int):
+        epoch, index = divmod(int(key), len(self.dataset))
+        if epoch != self._epoch:
+            set_dataset_epoch(self.dataset, epoch)
+            self._epoch = epoch
+        return self.dataset[index]
+
+    def __getattr__(self, name: str):
+        # Delegate (categories, summary, ...) to the wrapped dataset.
+        if name == "dataset":
+            raise AttributeError(name)
+        return getattr(self.dataset, name)
 
 
 def _lightning():
@@ -544,8 +601,9 @@ def make_data_module(config: Mapping, model_config):
             # Our own sampler: a seeded permutation per epoch, split across ranks (Lightning's
             # automatic DistributedSampler always shuffles training data), which a resumed run
             # can fast-forward to the batch it stopped at (see GlissandoLightningModule).
-            sampler = EpochSampler(len(dataset), shuffle, self.seed, rank, world)
+            sampler = EpochSampler(len(dataset), shuffle, self.seed, rank, world, training)
             if training:
+                dataset = EpochTaggedDataset(dataset)
                 module = None if trainer is None else trainer.lightning_module
                 resume = getattr(module, "resume_position", None)
                 if resume is not None:
