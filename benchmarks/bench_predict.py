@@ -9,6 +9,9 @@ onnxruntime >= 1.3x faster than plain eager at 1 object.
 
     .venv/bin/python benchmarks/bench_predict.py            # full table (~1-3 min on 2 cores)
     .venv/bin/python benchmarks/bench_predict.py --quick    # demo config only, fewer repeats
+    .venv/bin/python benchmarks/bench_predict.py --threads 1  # on a loaded machine
+
+Run it on a quiet machine (check the load average it prints): both engines use every CPU.
 """
 
 from __future__ import annotations
@@ -61,9 +64,10 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--threads",
         type=int,
-        default=1,
-        help="intra-op threads of both engines (default 1: on a shared, loaded machine two "
-        "spinning OpenMP threads make eager PyTorch 10-100x slower and the figures meaningless)",
+        default=os.cpu_count() or 1,
+        help="intra-op threads of both engines (default: every CPU, as a deployment would use; "
+        "pass 1 on a shared, loaded machine, where spinning OpenMP threads that lose their core "
+        "make eager PyTorch 10-100x slower and the figures meaningless)",
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
