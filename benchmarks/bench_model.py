@@ -2,12 +2,15 @@
 
 Measured in one run:
 
-- the machine's float32 matrix-multiply rate (2048 x 2048 matmul) and its memory read bandwidth
-  (summing a 256 MiB tensor);
+- the machine's float32 matrix-multiply rate (2048 x 2048 matmul), its memory read bandwidth
+  (summing a 256 MiB tensor) and the bandwidth of a batch-1 fully connected layer (a
+  matrix-vector product over 256 MB of weights, what the point decoder does per frame);
 - inference latency of the paper config at batch 1 (eager `torch.no_grad`, and
   `glissando.model.fast_inference`), its FLOP count (`FlopCounterMode`), the compute floor
-  FLOPs / matmul rate and the weight-streaming floor (weight bytes / bandwidth); anchor: the paper's
-  0.314 s per frame (GPU);
+  FLOPs / matmul rate, the weight-streaming floor (weight bytes / bandwidth) and the sequential
+  floor (convolution FLOPs / matmul rate + FC weight bytes / matrix-vector bandwidth: layers run
+  one after another, and at batch 1 an FC layer can go no faster than its weights stream in);
+  anchor: the paper's 0.314 s per frame (GPU);
 - training steps (forward + backward + Adam; MSE on points + translation + scale + KL, hierarchy
   precomputed as a DataLoader would) of the paper config at batch 8 and of the demo config at
   batch 16, in samples per second.
@@ -54,6 +57,13 @@ def read_bandwidth(repeats: int) -> float:
     x = torch.ones(64 * 1024 * 1024)
     _, best = timed(lambda: x.sum(), repeats)
     return x.numel() * 4 / best
+
+
+def matvec_bandwidth(repeats: int) -> float:
+    """Best weight bytes/s of a float32 (16384 x 4096) @ (4096,) product (256 MB of weights)."""
+    w, v = torch.randn(16384, 4096), torch.randn(4096, 1)
+    _, best = timed(lambda: w @ v, repeats)
+    return w.numel() * 4 / best
 
 
 def make_batch(config: GlissandoConfig, b: int) -> dict:
@@ -114,6 +124,8 @@ def main() -> None:
     bandwidth = read_bandwidth(5)
     rows.append(("fp32 matmul rate (2048^3)", f"{rate / 1e9:.1f} GFLOP/s", "", ""))
     rows.append(("memory read bandwidth", f"{bandwidth / 1e9:.1f} GB/s", "", ""))
+    fc_bandwidth = matvec_bandwidth(5)
+    rows.append(("FC batch-1 bandwidth (256 MB matvec)", f"{fc_bandwidth / 1e9:.1f} GB/s", "", ""))
 
     config = GlissandoConfig.paper()
     torch.manual_seed(0)
@@ -139,6 +151,23 @@ def main() -> None:
         )
     )
     floor = max(compute_floor, memory_floor)
+    linear_ops = {"mm", "addmm", "bmm", "baddbmm"}
+    op_flops = counter.get_flop_counts().get("Global", {})
+    linear_flops = sum(v for op, v in op_flops.items() if str(op).split(".")[1] in linear_ops)
+    linear_bytes = 4 * sum(
+        m.weight.numel()
+        for n, m in model.named_modules()
+        if isinstance(m, torch.nn.Linear) and "point_encoder" not in n
+    )
+    sequential_floor = (flops - linear_flops) / rate + linear_bytes / fc_bandwidth
+    rows.append(
+        (
+            "sequential floor (conv FLOPs / rate + FC bytes / FC bandwidth)",
+            f"{sequential_floor * 1e3:.1f} ms",
+            f"1.5x compute floor = {1.5 * compute_floor * 1e3:.1f} ms",
+            f"{sequential_floor / compute_floor:.1f}x compute floor",
+        )
+    )
 
     def eager() -> None:
         with torch.no_grad():
