@@ -41,6 +41,13 @@ def tiny_overrides(root: Path, **extra) -> list[str]:
         "optim.gammas": "[]",
         "optim.warmup_steps": 0,
         "loss.shape": "chamfer",
+        # The paper's weights and no augmentation, whatever configs/demo.yaml tunes for its run.
+        "loss.w_shape": 1.0,
+        "loss.w_kld": 100.0,
+        "loss.w_pose": 100.0,
+        "loss.w_scale": 10.0,
+        "loss.pose_form": "coupled",
+        "data.augment": False,
     }
     values.update(extra)
     return [f"{k}={v}" for k, v in values.items()]

@@ -26,11 +26,19 @@ from glissando.errors import UserError
 
 #: Synthetic dataset of the demo (keyword arguments of generate_dataset that it accepts).
 DEMO_DATA = {
-    "scenes_train": 200,
-    "scenes_val": 6,
-    "scenes_test": 12,
+    "scenes_train": 500,
+    "scenes_val": 8,
+    "scenes_test": 24,
     "images_per_scene": 4,
-    "instances_per_category": (24, 4, 8),  # train / val / test instances: disjoint sets
+    # Train / val / test instances: disjoint sets. Measured (docs/results.md, Demo): with 24
+    # training instances per category a category probe on the demo U-Net memorised them and
+    # generalised poorly to held-out instances; 240 per category and scenes without distractor
+    # clutter generalise better. 1-5 objects per scene keep the camera far enough that few
+    # objects are cut by the image border (with 1-3 the scenes are small and the camera close).
+    "instances_per_category": (240, 4, 8),
+    "min_objects": 1,
+    "max_objects": 5,
+    "max_distractors": 0,
     "seed": 0,
     "workers": 2,
 }
