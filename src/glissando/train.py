@@ -421,21 +421,27 @@ def _subset(dataset, max_samples: int | None, seed: int):
     return torch.utils.data.Subset(dataset, order.tolist())
 
 
+def base_datasets(dataset):
+    """The datasets under wrappers, in order: through ``.datasets`` (ConcatDataset) and
+    ``.dataset`` (Subset, SkipBadSamples, EpochTaggedDataset)."""
+    if hasattr(dataset, "datasets"):
+        for part in dataset.datasets:
+            yield from base_datasets(part)
+    elif hasattr(dataset, "dataset"):
+        yield from base_datasets(dataset.dataset)
+    else:
+        yield dataset
+
+
 def dataset_categories(dataset) -> list[str]:
-    """Category names of a dataset (or of the dataset under Subset / ConcatDataset wrappers)."""
-    inner = dataset
-    while True:
+    """Category names of a dataset (of the first one under wrappers that has them)."""
+    for inner in base_datasets(dataset):
         categories = getattr(inner, "categories", None)
         if categories is not None:
             return list(categories)
-        if hasattr(inner, "datasets"):
-            inner = inner.datasets[0]
-        elif hasattr(inner, "dataset"):
-            inner = inner.dataset
-        else:
-            from glissando.data.schema import NOCS_CATEGORIES
+    from glissando.data.schema import NOCS_CATEGORIES
 
-            return list(NOCS_CATEGORIES)
+    return list(NOCS_CATEGORIES)
 
 
 class EpochSampler:
@@ -499,19 +505,11 @@ class EpochSampler:
 
 
 def set_dataset_epoch(dataset, epoch: int) -> None:
-    """Call ``set_epoch(epoch)`` on every dataset under ``dataset`` that has one (through
-    SkipBadSamples, Subset and ConcatDataset wrappers): the augmentation stream of the loaders."""
-    import torch
-
-    from glissando.data.schema import SkipBadSamples
-
-    if isinstance(dataset, SkipBadSamples | torch.utils.data.Subset):
-        set_dataset_epoch(dataset.dataset, epoch)
-    elif isinstance(dataset, torch.utils.data.ConcatDataset):
-        for part in dataset.datasets:
-            set_dataset_epoch(part, epoch)
-    elif callable(getattr(dataset, "set_epoch", None)):
-        dataset.set_epoch(epoch)
+    """Call ``set_epoch(epoch)`` on every dataset under ``dataset`` (`base_datasets`) that has
+    one: the augmentation stream of the loaders."""
+    for inner in base_datasets(dataset):
+        if callable(getattr(inner, "set_epoch", None)):
+            inner.set_epoch(epoch)
 
 
 class EpochTaggedDataset:
