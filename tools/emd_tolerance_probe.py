@@ -7,23 +7,13 @@ auction's guaranteed bound would make it faster than exact at N=512 (docs/result
 """
 
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from bench_ops import clouds, shape_like  # noqa: E402
+from bench_ops import best_time, clouds, shape_like  # noqa: E402
 from glissando.ops.emd import emd_assignment, matched_distance  # noqa: E402
-
-
-def best_time(fn, repeats: int = 3) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main() -> None:
@@ -35,11 +25,13 @@ def main() -> None:
     for kind in ("cube", "shape"):
         x, y = clouds(batch, n, n, 2, cpu) if kind == "cube" else shape_like(batch, n, 3, cpu)
         exact_perm = emd_assignment(x, y, method="exact")
-        t_exact = best_time(lambda x=x, y=y: emd_assignment(x, y, method="exact"))
+        t_exact = best_time(lambda x=x, y=y: emd_assignment(x, y, method="exact"), 3, cpu)
         exact = matched_distance(x.double(), y.double(), exact_perm)
         for tol in (0.01, 0.02, 0.03, 0.05):
             perm = emd_assignment(x, y, rel_tol=tol)
-            t_auction = best_time(lambda x=x, y=y, tol=tol: emd_assignment(x, y, rel_tol=tol))
+            t_auction = best_time(
+                lambda x=x, y=y, tol=tol: emd_assignment(x, y, rel_tol=tol), 3, cpu
+            )
             approx = matched_distance(x.double(), y.double(), perm)
             error = float(((approx - exact) / exact).max())
             print(

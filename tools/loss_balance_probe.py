@@ -20,7 +20,7 @@ import torch
 from glissando import ops
 from glissando.losses import LossConfig, glissando_loss
 from glissando.model import GlissandoConfig, GlissandoNet
-from glissando.train import load_config, make_data_module, model_config_from, rotation_errors_deg
+from glissando.train import load_config, make_data_module, rotation_errors_deg
 
 KEYS = ("image", "K_crop", "R", "t", "s", "points", "symmetric")
 
@@ -59,9 +59,8 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     config = GlissandoConfig.from_dict({**GlissandoConfig.demo().to_dict(), "point_encoder": False})
-    base = model_config_from(load_config("configs/demo.yaml")["model"])
-    train = load_split(root, "camera_train", base)
-    val = load_split(root, "camera_val", base)
+    train = load_split(root, "camera_train", config)
+    val = load_split(root, "camera_val", config)
     net = GlissandoNet(config)
     optimizer = torch.optim.Adam(net.parameters(), lr)
     n = train["image"].shape[0]
