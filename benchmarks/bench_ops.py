@@ -17,6 +17,11 @@ How things are measured (and why):
   ``torch.cuda.max_memory_allocated`` minus the memory allocated before the call.
 - EMD error: relative excess of the auction's matched mean distance over the exact optimum
   (scipy ``linear_sum_assignment``), both evaluated in float64, max and mean over the batch.
+- EMD time: the auction's value names the path that ran (``cpu, numba``: the compiled
+  Gauss-Seidel auction, clouds on a thread pool; ``cpu, numpy``: the vectorised fallback
+  without numba; ``cuda, torch``); exact runs scipy on a thread pool. The first auction call of
+  the process (numba's cache load, or its compilation on a fresh machine) is reported on its
+  own row and is not part of the timed repeats.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from glissando.ops import (  # noqa: E402
     farthest_point_sample_torch,
     matched_distance,
 )
+from glissando.ops.emd import auction_cpu_path  # noqa: E402
 
 ROWS: list[tuple[str, str, str, str, str]] = []
 
@@ -223,6 +229,8 @@ def bench_chamfer_single_thread(device: torch.device) -> None:
 
 def bench_emd(device: torch.device, quick: bool) -> None:
     settings = [(512, 8), (2048, 8)] if not quick else [(512, 8), (2048, 2)]
+    path = auction_cpu_path() if device.type == "cpu" else "torch"
+    first_call = True
     for n, batch in settings:
         for kind in ("cube", "shape"):
             if kind == "cube":
@@ -230,12 +238,23 @@ def bench_emd(device: torch.device, quick: bool) -> None:
             else:
                 x, y = shape_like(batch, n, 3, device)
             xc, yc = x.cpu(), y.cpu()
-            repeats = 1 if (quick or n > 1000) else 2
+            repeats = 1 if (quick or n > 1000) else 5
             perm_exact = emd_assignment(xc, yc, method="exact")
             t_exact = best_time(
                 lambda xc=xc, yc=yc: emd_assignment(xc, yc, method="exact"), repeats, device
             )
+            t_first = time.perf_counter()
             perm_auction = emd_assignment(x, y, method="auction")
+            t_first = time.perf_counter() - t_first
+            if first_call:
+                first_call = False
+                row(
+                    f"EMD auction first call N={n} B={batch} {kind}",
+                    f"{t_first:.3f} s ({device.type}, {path})",
+                    "includes numba's cache load (or compilation on a fresh machine)",
+                    "-",
+                    None,
+                )
             t_auction = best_time(
                 lambda x=x, y=y: emd_assignment(x, y, method="auction"), repeats, device
             )
@@ -252,7 +271,7 @@ def bench_emd(device: torch.device, quick: bool) -> None:
             )
             row(
                 f"EMD assignment time {label}",
-                f"auction {t_auction:.3f} s ({device.type})",
+                f"auction {t_auction:.3f} s ({device.type}, {path})",
                 f"exact {t_exact:.3f} s (scipy, {os.cpu_count()} threads); target faster",
                 f"{t_exact / t_auction:.2f}x",
                 t_auction < t_exact,

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import importlib
+
+import numpy as np
 import pytest
 import torch
 
 from glissando.ops import auction_assignment, emd, emd_assignment, emd_naive, matched_distance
+from glissando.ops.emd import auction_cpu_path
+
+emd_module = importlib.import_module("glissando.ops.emd")  # the package attribute is the function
+CPU_PATHS = ("numba", "numpy")
 
 
 def _pair(seed: int, batch: int, n: int, dtype=torch.float64, shape_like: bool = False):
@@ -64,7 +71,8 @@ def test_auction_within_stated_tolerance_of_exact(n, shape_like, candidates):
     x, y = _pair(n, 2, n, torch.float32, shape_like=shape_like)
     centroid = y.mean(dim=1, keepdim=True)
     cost = torch.cdist(x - centroid, y - centroid, compute_mode="donot_use_mm_for_euclid_dist")
-    perm = auction_assignment(cost, rel_tol=0.01, candidates=candidates)
+    # Candidate lists are the numpy path's (the compiled path reads full rows).
+    perm = auction_assignment(cost, rel_tol=0.01, candidates=candidates, cpu_path="numpy")
     assert perm.shape == (2, n) and perm.dtype == torch.int64
     assert _is_permutation(perm)
     exact = emd(x.double(), y.double(), method="exact")
@@ -94,12 +102,13 @@ def test_auction_recovers_a_shuffle_exactly():
     assert emd(x, y).max().item() < 1e-5
 
 
-def test_auction_assignment_on_known_cost_matrix():
+@pytest.mark.parametrize("cpu_path", CPU_PATHS)
+def test_auction_assignment_on_known_cost_matrix(cpu_path):
     # Optimal is the anti-diagonal (cost 0); the diagonal costs 1 per person.
     n = 5
     cost = 1.0 - torch.eye(n).flip(1)
     cost = cost + torch.eye(n) * 0.5
-    perm = auction_assignment(cost[None], rel_tol=1e-3)
+    perm = auction_assignment(cost[None], rel_tol=1e-3, cpu_path=cpu_path)
     assert perm[0].tolist() == [4, 3, 2, 1, 0]
 
 
@@ -136,15 +145,17 @@ def test_emd_errors():
         emd_naive(torch.zeros(1, 9, 3), torch.zeros(1, 9, 3))
 
 
-def test_auction_candidate_lists_cannot_trap_it():
+@pytest.mark.parametrize("cpu_path", CPU_PATHS)
+def test_auction_candidate_lists_cannot_trap_it(cpu_path):
     # Every person's candidate list holds the same few objects (x is a tight cluster beside
-    # y's corner): the candidate stage cannot assign everybody, the full-row stage must.
+    # y's corner): the candidate stage cannot assign everybody, the full-row stage must. For
+    # the compiled path (full rows) it is the hard case of all persons wanting the same objects.
     g = torch.Generator().manual_seed(5)
     x = 0.01 * torch.rand(2, 150, 3, generator=g) - 0.5
     y = torch.rand(2, 150, 3, generator=g)
     centroid = y.mean(dim=1, keepdim=True)
     cost = torch.cdist(x - centroid, y - centroid, compute_mode="donot_use_mm_for_euclid_dist")
-    perm = auction_assignment(cost, rel_tol=0.01, candidates=8)
+    perm = auction_assignment(cost, rel_tol=0.01, candidates=8, cpu_path=cpu_path)
     assert _is_permutation(perm)
     exact = emd(x.double(), y.double(), method="exact")
     approx = matched_distance(x.double(), y.double(), perm)
@@ -161,31 +172,33 @@ def _cost(x, y):
     return torch.cdist(x - centroid, y - centroid, compute_mode="donot_use_mm_for_euclid_dist")
 
 
+@pytest.mark.parametrize("cpu_path", CPU_PATHS)
 @pytest.mark.parametrize("rel_tol", [0.003, 0.05, 0.2])
 @pytest.mark.parametrize("shape_like", [False, True])
-def test_auction_certificate_respects_other_tolerances(rel_tol, shape_like):
-    # The CPU auction stops as soon as its duality certificate proves rel_tol; a looser
+def test_auction_certificate_respects_other_tolerances(rel_tol, shape_like, cpu_path):
+    # The CPU auctions stop as soon as their duality certificate proves rel_tol; a looser
     # tolerance must still hold, and a tighter one must be reached.
     x, y = _pair(7, 3, 256, torch.float32, shape_like=shape_like)
-    perm = auction_assignment(_cost(x, y), rel_tol=rel_tol)
+    perm = auction_assignment(_cost(x, y), rel_tol=rel_tol, cpu_path=cpu_path)
     assert _is_permutation(perm)
     relative_error = _relative_error_of(perm, x, y)
     assert bool((relative_error > -1e-9).all())
     assert bool((relative_error < rel_tol).all()), relative_error
 
 
-@pytest.mark.parametrize("candidates", [0, 32])
-def test_auction_failed_certificate_falls_back_to_guaranteed_phase(monkeypatch, candidates):
+@pytest.mark.parametrize("cpu_path,candidates", [("numpy", 0), ("numpy", 32), ("numba", 0)])
+def test_auction_failed_certificate_falls_back_to_guaranteed_phase(
+    monkeypatch, cpu_path, candidates
+):
     # An intermediate target eps far too large for the certificate: the auction must then scale
     # again on full rows (candidate lists) or run its full-row phase at the guaranteed eps
     # (full rows throughout), and still meet the bound.
-    import importlib
-
-    emd_module = importlib.import_module("glissando.ops.emd")  # the attribute is the function
     monkeypatch.setattr(emd_module, "_TARGET_FACTOR", 60.0)
     for shape_like in (False, True):
         x, y = _pair(9, 2, 300, torch.float32, shape_like=shape_like)
-        perm = auction_assignment(_cost(x, y), rel_tol=0.01, candidates=candidates)
+        perm = auction_assignment(
+            _cost(x, y), rel_tol=0.01, candidates=candidates, cpu_path=cpu_path
+        )
         assert _is_permutation(perm)
         assert bool((_relative_error_of(perm, x, y) < 0.01).all())
 
@@ -201,3 +214,157 @@ def test_torch_auction_path_within_tolerance(candidates, sequential_tail):
     assert _is_permutation(perm)
     relative_error = _relative_error_of(perm, x, y)
     assert bool((relative_error > -1e-9).all()) and bool((relative_error < 0.01).all())
+
+
+# ---------------------------------------------------------------- compiled CPU auction (numba)
+
+
+def test_numba_is_the_cpu_auction_path():
+    # numba is a dependency: without the compiled path this fails (the numpy path would run).
+    import numba  # noqa: F401
+
+    assert auction_cpu_path() == "numba"
+
+
+def _exact_and_auction(x, y, **kwargs):
+    perm = emd_assignment(x, y, method="auction", **kwargs)
+    exact = emd(x.double(), y.double(), method="exact")
+    return perm, exact, matched_distance(x.double(), y.double(), perm)
+
+
+def _clouds(kind: str, seed: int, batch: int, n: int):
+    g = torch.Generator().manual_seed(seed)
+    if kind == "cube":
+        return torch.rand(batch, n, 3, generator=g), torch.rand(batch, n, 3, generator=g)
+    if kind == "shape":
+        return _pair(seed, batch, n, torch.float32, shape_like=True)
+    if kind == "duplicates":  # every point of x four times (ties in every row and column)
+        x = torch.rand(batch, (n + 3) // 4, 3, generator=g).repeat(1, 4, 1)[:, :n]
+        return x, torch.rand(batch, n, 3, generator=g)
+    if kind == "self":  # a cloud against a shuffle of itself: optimum 0
+        x = torch.rand(batch, n, 3, generator=g)
+        return x, x[:, torch.randperm(n, generator=g)]
+    if kind == "coincident":  # all of x at one point: every assignment is optimal
+        return torch.full((batch, n, 3), 0.25), torch.rand(batch, n, 3, generator=g)
+    raise ValueError(kind)
+
+
+_KINDS = ("cube", "shape", "duplicates", "self", "coincident")
+
+
+@pytest.mark.parametrize(
+    "n,batch,kind",
+    [(n, b, k) for n in (1, 2, 7, 64) for b in (1, 3) for k in _KINDS]
+    + [(512, b, k) for b in (1, 3) for k in ("cube", "shape", "self")],
+)
+def test_numba_auction_permutation_within_tolerance(n, batch, kind):
+    x, y = _clouds(kind, n + batch, batch, n)
+    perm, exact, approx = _exact_and_auction(x, y)
+    assert perm.shape == (batch, n) and perm.dtype == torch.int64
+    assert _is_permutation(perm)
+    assert bool((approx >= exact - 1e-6).all())
+    assert bool((approx <= exact * 1.01 + 1e-6).all()), (approx - exact) / exact
+    if kind == "self":
+        assert approx.max().item() < 1e-5  # the eps floor is far below the point spacing
+
+
+def test_numba_points_and_cost_paths_agree_with_the_numpy_guarantee():
+    # The compiled path from points (distances built per thread), from a cost tensor, and the
+    # numpy path: three valid assignments, each within 1% of exact, none below it.
+    for shape_like in (False, True):
+        x, y = _pair(21, 3, 400, torch.float32, shape_like=shape_like)
+        exact = emd(x.double(), y.double(), method="exact")
+        perms = [
+            emd_assignment(x, y, method="auction"),
+            auction_assignment(_cost(x, y), cpu_path="numba"),
+            auction_assignment(_cost(x, y), cpu_path="numpy"),
+        ]
+        for perm in perms:
+            assert _is_permutation(perm)
+            approx = matched_distance(x.double(), y.double(), perm)
+            assert bool((approx >= exact - 1e-9).all())
+            assert bool((approx <= exact * 1.01).all())
+
+
+def test_numba_auction_hard_case_cluster_against_cube():
+    # All persons want the same few objects (a tight cluster beside a cube's corner): the
+    # numpy path takes seconds here at N=512; the compiled one must still meet the bound.
+    g = torch.Generator().manual_seed(3)
+    x = 0.01 * torch.rand(2, 512, 3, generator=g) - 0.5
+    y = torch.rand(2, 512, 3, generator=g)
+    perm, exact, approx = _exact_and_auction(x, y)
+    assert _is_permutation(perm)
+    assert bool((approx <= exact * 1.01).all())
+
+
+def test_numba_auction_gradient_flows_through_matched_pairs():
+    x, y = _pair(4, 2, 64, torch.float64)
+    x.requires_grad_()
+    y.requires_grad_()
+    value = emd(x, y, method="auction")
+    grad_x, grad_y = torch.autograd.grad(value.sum(), (x, y))
+    perm = emd_assignment(x.detach(), y.detach(), method="auction")
+    y_matched = torch.gather(y.detach(), 1, perm[..., None].expand(-1, -1, 3))
+    diff = x.detach() - y_matched
+    unit = diff / diff.norm(dim=-1, keepdim=True) / 64
+    torch.testing.assert_close(grad_x, unit, rtol=1e-6, atol=1e-9)
+    # y's gradient is minus the same vectors, scattered to the matched points.
+    expected_y = torch.zeros_like(y).scatter_(1, perm[..., None].expand(-1, -1, 3), -unit)
+    torch.testing.assert_close(grad_y, expected_y, rtol=1e-6, atol=1e-9)
+
+
+def test_numba_best_two_matches_numpy():
+    # The lane-interleaved scan against a plain sort, on rows shorter than, equal to and longer
+    # than the vectorised block, with ties.
+    best_two = emd_module._nb_best_two
+    lanes = emd_module._LANES
+    rng = np.random.default_rng(0)
+    scratch = (np.empty(lanes), np.empty(lanes), np.empty(lanes, np.int64))
+    for n in (1, 2, 17, 4 * lanes - 1, 4 * lanes, 4 * lanes + 5, 513):
+        for ties in (False, True):
+            row = rng.random(n).astype(np.float32)
+            price = rng.random(n)
+            if ties:
+                row = np.round(row * 4).astype(np.float32) / 4
+                price = np.round(price * 4) / 4
+            reduced = row.astype(np.float64) + price
+            best, first, second = best_two(row, price, *scratch)
+            order = np.argsort(reduced, kind="stable")
+            assert best == order[0] and first == reduced[order[0]]
+            assert second == (reduced[order[1]] if n > 1 else np.inf)
+
+
+def test_numba_auction_bid_limit_raises():
+    x, y = _pair(5, 2, 64, torch.float32)
+    with pytest.raises(RuntimeError, match=r"did not converge in 64 bids"):
+        auction_assignment(_cost(x, y), cpu_path="numba", max_rounds=1)
+
+
+def test_all_zero_costs_terminate_on_every_cpu_path():
+    # eps would be 0 (max cost 0): both CPU paths must stop, with any permutation.
+    for cpu_path in CPU_PATHS:
+        perm = auction_assignment(torch.zeros(2, 20, 20), cpu_path=cpu_path)
+        assert _is_permutation(perm)
+
+
+def test_numpy_fallback_when_numba_is_missing(monkeypatch):
+    monkeypatch.setattr(emd_module, "numba", None)
+    assert auction_cpu_path() == "numpy"
+    x, y = _pair(11, 2, 200, torch.float32, shape_like=True)
+    perm, exact, approx = _exact_and_auction(x, y)
+    assert _is_permutation(perm) and bool((approx <= exact * 1.01).all())
+    with pytest.raises(ValueError, match=r"needs numba"):
+        auction_assignment(_cost(x, y), cpu_path="numba")
+    with pytest.raises(ValueError, match=r"cpu_path must be one of"):
+        auction_assignment(_cost(x, y), cpu_path="cuda")
+
+
+@pytest.mark.parametrize("cpu_path", CPU_PATHS)
+def test_auction_empty_batch_and_bad_scale_factor(cpu_path):
+    assert auction_assignment(torch.zeros(0, 5, 5), cpu_path=cpu_path).shape == (0, 5)
+    with pytest.raises(ValueError, match=r"scale_factor must be > 1"):
+        auction_assignment(torch.zeros(1, 5, 5), scale_factor=1.0, cpu_path=cpu_path)
+
+
+def test_emd_auction_empty_batch():
+    assert emd_assignment(torch.zeros(0, 5, 3), torch.zeros(0, 5, 3)).shape == (0, 5)

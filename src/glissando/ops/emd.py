@@ -13,14 +13,16 @@ the gradient finite where two points coincide and biases the value by at most 1e
 - ``method="exact"``: ``scipy.optimize.linear_sum_assignment`` on the float64 distance matrix; the
   reference and the metric (DESIGN section 3). scipy releases the GIL there, so a batch runs on a
   thread pool (measured 1.8x on 2 cores at N=2048).
-- ``method="auction"``: Bertsekas' auction algorithm with epsilon scaling, vectorised over the
-  batch (numpy on CPU, torch on other devices; see ``auction_assignment``). Its result's mean
-  cost is **guaranteed** at most ``rel_tol`` (default 1%) above the optimum, proved per cloud by
-  a duality certificate (any prices give a lower bound of the optimum) or by the auction
-  theorem (total cost within N * eps of optimal after a full-row phase at eps <= rel_tol x a
-  lower bound / N), unless the clouds nearly coincide (eps is floored at 1e-5 x the largest
-  distance), up to float32 rounding of the costs. Measured errors are ~10x below the bound
-  (docs/ops.md).
+- ``method="auction"``: Bertsekas' auction algorithm with epsilon scaling (see
+  ``auction_assignment``). CPU tensors: a compiled sequential (Gauss-Seidel) auction per cloud
+  (numba, ``_auction_numba``; clouds on a thread pool, the GIL released), or, where numba does
+  not import, the vectorised numpy auction (``_auction_cpu``); other devices: the vectorised
+  torch auction (``_auction``). Its result's mean cost is **guaranteed** at most ``rel_tol``
+  (default 1%) above the optimum, proved per cloud by a duality certificate (any prices give a
+  lower bound of the optimum) or by the auction theorem (total cost within N * eps of optimal
+  after a full-row phase at eps <= rel_tol x a lower bound / N), unless the clouds nearly
+  coincide (eps is floored at 1e-5 x the largest distance), up to float32 rounding of the
+  costs. Measured errors are ~10x below the bound (docs/ops.md).
 """
 
 from __future__ import annotations
@@ -34,7 +36,19 @@ import torch
 
 from glissando.ops._checks import check_points, check_same_batch
 
-__all__ = ["emd", "emd_assignment", "emd_naive", "auction_assignment", "matched_distance"]
+try:  # a dependency (pyproject.toml); the numpy auction stands in where it does not import
+    import numba
+except ImportError:  # pragma: no cover - exercised only on installs without numba
+    numba = None
+
+__all__ = [
+    "emd",
+    "emd_assignment",
+    "emd_naive",
+    "auction_assignment",
+    "auction_cpu_path",
+    "matched_distance",
+]
 
 _SQRT_EPS = 1e-12
 # Candidate-stage rounds without a new minimum of unassigned persons before handing over to the
@@ -43,6 +57,13 @@ _STALL_ROUNDS = 50
 # Vectorised rounds reading at most this many cost entries use full rows (cheap and exact).
 _DENSE_ENTRIES = 1 << 16
 _METHODS = ("auction", "exact")
+_CPU_PATHS = ("numba", "numpy")
+
+
+def auction_cpu_path() -> str:
+    """Which implementation ``method="auction"`` runs on CPU tensors: ``"numba"`` (compiled
+    Gauss-Seidel auction) when numba imports, else ``"numpy"`` (vectorised auction)."""
+    return "numba" if numba is not None else "numpy"
 
 
 def _check(x: torch.Tensor, y: torch.Tensor, method: str) -> None:
@@ -93,11 +114,12 @@ def auction_assignment(
     sequential_tail: int = 4,
     candidates: int = 32,
     max_rounds: int = 1_000_000,
+    cpu_path: str | None = None,
 ) -> torch.Tensor:
     """Near-optimal assignment of an equal-size cost matrix by the auction algorithm.
 
-    Forward auction with epsilon scaling, vectorised over the batch. The result's mean cost is
-    **at most ``rel_tol`` (relative) above the optimum**, proved for every cloud by one of:
+    Forward auction with epsilon scaling. The result's mean cost is **at most ``rel_tol``
+    (relative) above the optimum**, proved for every cloud by one of:
 
     - a duality certificate: for any prices p, ``D = sum_i min_j (C_ij + p_j) - sum_j p_j`` (and
       its tightening ``sum_i u_i + sum_j min_i (C_ij - u_i)``) is a lower bound of the optimal
@@ -108,7 +130,17 @@ def auction_assignment(
       ``rel_tol * D_best / N`` with D_best the best lower bound so far (at least
       ``N * max(mean row min, mean column min)``).
 
-    CPU tensors (``_auction_cpu``, numpy on the tensors' memory, one torch thread):
+    CPU tensors, ``cpu_path="numba"`` (the default when numba imports; ``_auction_numba``): a
+    compiled sequential (Gauss-Seidel) auction per cloud over full rows, float64 prices, the
+    clouds on a thread pool (the kernel releases the GIL); eps starts at max cost /
+    ``_NUMBA_START_DIVISOR``, is divided by ``scale_factor`` per phase and lands on
+    ``_TARGET_FACTOR`` x the guaranteed eps as below; after each phase the certificate is
+    evaluated (the column pass only near the end), a proved cloud stops, otherwise only the
+    persons violating eps-CS for the new eps are unassigned (prices kept). Every phase reads
+    full rows, so the auction theorem applies to each.
+
+    CPU tensors, ``cpu_path="numpy"`` (the fallback without numba; ``_auction_cpu``, numpy on
+    the tensors' memory, one torch thread):
 
     - Jacobi rounds (all unassigned persons bid at once, highest bid per object wins) over each
       person's ``candidates`` cheapest objects while many persons bid, over full rows once a
@@ -126,23 +158,44 @@ def auction_assignment(
     then a full-row phase at ``eps_final = max(rel_tol * LB, 1e-5 * max cost)``, LB = max(mean
     row min, mean column min); ``phase_tail_fraction`` applies there only).
 
-    Both floors eps at 1e-5 x the largest cost (float32 prices), so the bound is proved only
-    when the clouds do not nearly coincide (LB above ~1e-3 x the largest cost).
+    All paths floor eps at 1e-5 x the largest cost (float32 prices in the vectorised ones; the
+    same floor in the compiled one), so the bound is proved only when the clouds do not nearly
+    coincide (LB above ~1e-3 x the largest cost).
 
     Args:
-        cost: (B, N, N) float tensor, cost[b, i, j] >= 0 of matching person i with object j.
+        cost: (B, N, N) float tensor, cost[b, i, j] >= 0 of matching person i with object j
+            (finite; the compiled path reads it as float32).
         rel_tol: guaranteed relative excess of the mean cost over the optimum.
         scale_factor: epsilon divisor between phases.
         phase_tail_fraction: unassigned fraction at which an intermediate phase ends (non-CPU).
-        sequential_tail: bidder count at or below which CPU runs bid one at a time.
-        candidates: candidate-list length k (0, 1 or >= N: full rows only).
-        max_rounds: safety limit on vectorised bidding rounds (RuntimeError when exceeded).
+        sequential_tail: bidder count at or below which numpy CPU runs bid one at a time.
+        candidates: candidate-list length k of the numpy CPU and torch paths (0, 1 or >= N:
+            full rows only); the compiled path always reads full rows.
+        max_rounds: safety limit (RuntimeError when exceeded) on vectorised bidding rounds, and
+            on ``max_rounds * N`` single bids per cloud in the compiled path.
+        cpu_path: ``"numba"`` or ``"numpy"`` for CPU tensors; None: :func:`auction_cpu_path`.
+            Ignored for other devices.
 
     Returns:
         (B, N) int64 permutation: person i gets object ``perm[b, i]``.
     """
     if cost.ndim != 3 or cost.shape[1] != cost.shape[2]:
         raise ValueError(f"cost must have shape (B, N, N), got {tuple(cost.shape)}")
+    if not scale_factor > 1.0:
+        raise ValueError(f"scale_factor must be > 1 (eps shrinks by it), got {scale_factor}")
+    if cost.shape[0] == 0:
+        return torch.zeros((0, cost.shape[1]), dtype=torch.int64, device=cost.device)
+    if cpu_path is None:
+        cpu_path = auction_cpu_path()
+    if cpu_path not in _CPU_PATHS:
+        raise ValueError(f"cpu_path must be one of {_CPU_PATHS}, got {cpu_path!r}")
+    if cost.device.type == "cpu" and cpu_path == "numba":
+        if numba is None:
+            raise ValueError('cpu_path="numba" needs numba, which does not import here')
+        perm = _auction_numba(
+            cost.detach().to(torch.float32).contiguous().numpy(), rel_tol, scale_factor, max_rounds
+        )
+        return torch.from_numpy(perm)
     if cost.device.type != "cpu":
         return _auction(
             cost,
@@ -303,7 +356,9 @@ def _auction_cpu(
     mean_row_min = cost_np.min(axis=2).mean(axis=1, dtype=np.float64)
     mean_col_min = cost_np.min(axis=1).mean(axis=1, dtype=np.float64)
     dual_best = n * np.maximum(mean_row_min, mean_col_min)
-    cost_floor = 1e-5 * max_cost  # keeps float32 prices meaningful (nearly coincident clouds)
+    # Keeps float32 prices meaningful (nearly coincident clouds); 1e-30: all-zero costs, where
+    # eps 0 would bid forever.
+    cost_floor = np.maximum(1e-5 * max_cost, 1e-30)
     eps = np.maximum(max_cost / _START_DIVISOR, cost_floor)
     done = np.zeros(batch, dtype=bool)
     dense_phase = not auction.use_candidates
@@ -490,6 +545,257 @@ class _NumpyAuction:
         self.assign[persons] = -1
 
 
+# ---------------------------------------------------------------- compiled CPU auction (numba)
+
+# First-phase eps of the compiled path: max cost / this (the numpy path starts at / 4).
+# Measured per cloud, one thread, the benchmark's clouds: N=512 2.8-3.6 ms against 3.2-3.8 ms
+# with / 4, N=2048 46-71 ms against 60-85 ms (3 phases instead of 4); / 20 and / 60 were within
+# noise of / 30, / 120 slower; scale factors 4-10 and target factors 2-3 within noise.
+_NUMBA_START_DIVISOR = 30.0
+# Reduced costs are scanned in this many interleaved lanes: per-lane min / second-min / arg-min
+# updates are independent selects that LLVM vectorises, which it does not do for one running
+# minimum without fast-math (measured: 1.4-1.5x faster scans at N=512 and 2048).
+_LANES = 16
+
+
+def _njit(function):
+    """``numba.njit`` with the on-disk cache (compiled once per machine and numba version, a
+    few seconds) and the GIL released (a batch's clouds run on threads); where numba does not
+    import, the plain function (never called then: ``auction_cpu_path()`` is ``"numpy"``)."""
+    if numba is None:
+        return function
+    return numba.njit(cache=True, nogil=True)(function)
+
+
+@_njit
+def _nb_best_two(row, price, lo, hi, at):
+    """Cheapest and second-cheapest reduced cost ``row[j] + price[j]`` of one person.
+
+    Args: row (N,) float32 costs, price (N,) float64; lo, hi (_LANES,) float64 and at (_LANES,)
+    int64 are scratch. Returns (j1, b1, b2): the cheapest object (lowest index among ties), its
+    reduced cost b1 and the lowest reduced cost b2 over the other objects (b2 == b1 on a tie,
+    inf when N = 1).
+    """
+    n = row.shape[0]
+    blocks = n // _LANES if n >= 4 * _LANES else 0  # short rows: the plain loop below only
+    for lane in range(_LANES):
+        lo[lane] = np.inf
+        hi[lane] = np.inf
+        at[lane] = 0
+    for block in range(blocks):
+        base = block * _LANES
+        for lane in range(_LANES):
+            r = row[base + lane] + price[base + lane]
+            low = lo[lane]
+            displaced = r if r > low else low
+            hi[lane] = displaced if displaced < hi[lane] else hi[lane]
+            at[lane] = block if r < low else at[lane]
+            lo[lane] = r if r < low else low
+    first, second, best = np.inf, np.inf, 0
+    for lane in range(_LANES):
+        r = lo[lane]
+        j = at[lane] * _LANES + lane
+        if r < first or (r == first and j < best):
+            second = first if first < hi[lane] else hi[lane]
+            first, best = r, j
+        else:
+            second = r if r < second else second
+            second = hi[lane] if hi[lane] < second else second
+    for j in range(blocks * _LANES, n):
+        r = row[j] + price[j]
+        if r < second:
+            if r < first:
+                second, first, best = first, r, j
+            else:
+                second = r
+    return best, first, second
+
+
+@_njit
+def _nb_auction(cost, rel_tol, scale_factor, start_divisor, target_factor, max_bids):
+    """Compiled auction of one cloud (``auction_assignment`` with ``cpu_path="numba"``).
+
+    Forward Gauss-Seidel auction (one bid at a time, each reading the person's full row) with
+    eps-scaling. Person i bids for its cheapest object j1 under reduced costs ``C[i, j] + p[j]``
+    and raises its price by (second cheapest - cheapest) + eps, evicting the previous owner;
+    afterwards i is within eps of its best object (eps-complementary slackness), and that stays
+    true while i keeps j1, because prices only rise. After each phase (everyone assigned):
+    primal P = sum_i C[i, perm[i]], dual ``D = sum_i u_i - sum_j p_j`` with u_i = min_j
+    (C[i, j] + p[j]) (a lower bound of the optimum for any prices; near the end also its
+    column tightening ``sum_i u_i + sum_j min_i (C[i, j] - u_i)``), all in float64 sums. The
+    cloud stops when ``P - D_best <= rel_tol * D_best`` or when the phase's eps was at most
+    ``rel_tol * D_best / N`` (then P <= OPT + N eps <= (1 + rel_tol) OPT); else eps shrinks and
+    only the persons violating eps-CS for the new eps are unassigned.
+
+    Args:
+        cost: (N, N) float32 C-contiguous, finite, >= 0.
+        rel_tol, scale_factor: as in ``auction_assignment``.
+        start_divisor: first eps = max cost / start_divisor.
+        target_factor: the phase that would land just above the guaranteed eps lands on
+            target_factor x it instead (``_TARGET_FACTOR``).
+        max_bids: safety limit on the number of bids.
+
+    Returns:
+        ((N,) int64 permutation, person i gets object perm[i]; status: 0, or 1 when max_bids
+        was exceeded and the permutation is incomplete).
+    """
+    n = cost.shape[0]
+    assign = np.full(n, -1, np.int64)
+    if n == 1:
+        assign[0] = 0
+        return assign, 0
+    # float64 prices: an increment of eps >= 1e-5 x max cost on a price of a few max costs is
+    # kept to ~1e-11 of eps (float32 prices, as in the vectorised paths: to ~1% of eps).
+    price = np.zeros(n)
+    owner = np.full(n, -1, np.int64)
+    row_best = np.empty(n)
+    col_best = np.full(n, np.inf)
+    stack = np.empty(n, np.int64)
+    lo, hi, at = np.empty(_LANES), np.empty(_LANES), np.empty(_LANES, np.int64)
+    max_cost = 0.0
+    row_min_total = 0.0
+    for i in range(n):
+        row_min = np.inf
+        for j in range(n):
+            c = np.float64(cost[i, j])
+            max_cost = c if c > max_cost else max_cost
+            row_min = c if c < row_min else row_min
+            col_best[j] = c if c < col_best[j] else col_best[j]
+        row_min_total += row_min
+    if max_cost == 0.0:  # all costs 0: any permutation is optimal (and eps would be 0)
+        for i in range(n):
+            assign[i] = i
+        return assign, 0
+    # Lower bounds of the optimal total: each person pays at least its row minimum, each object
+    # is paid at least its column minimum.
+    dual_best = max(row_min_total, col_best.sum())
+    eps_floor = 1e-5 * max_cost  # nearly coincident clouds: the bound is not proved below it
+    eps = max(max_cost / start_divisor, eps_floor)
+    bids = 0
+    while True:
+        top = 0
+        for i in range(n - 1, -1, -1):
+            if assign[i] < 0:
+                stack[top] = i
+                top += 1
+        while top > 0:  # last in, first out: an evicted person bids again at once
+            top -= 1
+            person = stack[top]
+            best, first, second = _nb_best_two(cost[person], price, lo, hi, at)
+            price[best] += second - first + eps
+            previous = owner[best]
+            owner[best] = person
+            assign[person] = best
+            if previous >= 0:
+                assign[previous] = -1
+                stack[top] = previous
+                top += 1
+            bids += 1
+            if bids > max_bids:
+                return assign, 1
+        primal = 0.0
+        row_total = 0.0
+        for i in range(n):
+            primal += cost[i, assign[i]]
+            _j, first, _second = _nb_best_two(cost[i], price, lo, hi, at)
+            row_best[i] = first
+            row_total += first
+        dual = row_total - price.sum()
+        # The column pass tightens the dual (~2x smaller gap) for one more pass over C; only
+        # worth it near the end.
+        if n * eps <= 6.0 * rel_tol * max(dual, dual_best):
+            col_best[:] = np.inf
+            for i in range(n):
+                u = row_best[i]
+                for j in range(n):
+                    v = cost[i, j] - u
+                    col_best[j] = v if v < col_best[j] else col_best[j]
+            dual = max(dual, row_total + col_best.sum())
+        dual_best = max(dual_best, dual)
+        eps_min = max(rel_tol * dual_best / n, eps_floor)
+        if primal - dual_best <= rel_tol * dual_best or eps <= eps_min * (1.0 + 1e-6):
+            return assign, 0
+        target = target_factor * eps_min
+        new_eps = eps / scale_factor
+        if new_eps < 3.0 * target:
+            new_eps = target  # land on the target instead of a phase just above it
+        if eps <= target * (1.0 + 1e-6):
+            new_eps = eps_min  # the target phase was not certified: the guaranteed eps
+        eps = max(new_eps, eps_min)
+        for i in range(n):
+            j = assign[i]
+            if cost[i, j] + price[j] > row_best[i] + eps:
+                assign[i] = -1
+                owner[j] = -1
+
+
+@_njit
+def _nb_auction_points(x, y, rel_tol, scale_factor, start_divisor, target_factor, max_bids):
+    """``_nb_auction`` on the Euclidean distances between x (N, 3) and y (N, 3), float64:
+    differences and square roots in float64 (no expansion rounding, no need to centre), stored
+    as float32 (one (N, N) matrix per call, i.e. per thread)."""
+    n = x.shape[0]
+    y_t = np.ascontiguousarray(y.T)  # (3, N): contiguous inner loop
+    cost = np.empty((n, n), np.float32)
+    for i in range(n):
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        for j in range(n):
+            d0 = x0 - y_t[0, j]
+            d1 = x1 - y_t[1, j]
+            d2 = x2 - y_t[2, j]
+            cost[i, j] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    return _nb_auction(cost, rel_tol, scale_factor, start_divisor, target_factor, max_bids)
+
+
+def _solve_clouds(solve, batch: int, max_bids: int) -> np.ndarray:
+    """Runs ``solve(b) -> (perm, status)`` for every cloud, on a thread pool of up to
+    ``os.cpu_count()`` threads (the kernels release the GIL); (B, N) int64."""
+    workers = min(batch, os.cpu_count() or 1)
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            results = list(pool.map(solve, range(batch)))
+    else:
+        results = [solve(b) for b in range(batch)]
+    if any(status != 0 for _, status in results):
+        raise RuntimeError(f"auction did not converge in {max_bids} bids")
+    return np.stack([perm for perm, _ in results])
+
+
+def _numba_settings(rel_tol: float, scale_factor: float, max_rounds: int, n: int) -> tuple:
+    # Fixed argument types: an int passed for a float would compile a second specialisation.
+    max_bids = int(max_rounds) * n
+    return (
+        float(rel_tol),
+        float(scale_factor),
+        float(_NUMBA_START_DIVISOR),
+        float(_TARGET_FACTOR),
+        max_bids,
+    )
+
+
+def _auction_numba(
+    cost: np.ndarray, rel_tol: float, scale_factor: float, max_rounds: int
+) -> np.ndarray:
+    """Compiled auction of (B, N, N) float32 C-contiguous costs -> (B, N) int64."""
+    batch, n, _ = cost.shape
+    settings = _numba_settings(rel_tol, scale_factor, max_rounds, n)
+    return _solve_clouds(lambda b: _nb_auction(cost[b], *settings), batch, settings[-1])
+
+
+def _auction_numba_points(
+    x: torch.Tensor, y: torch.Tensor, rel_tol: float, scale_factor: float = 5.0
+) -> np.ndarray:
+    """Compiled auction from points (B, N, 3), (B, N, 3) -> (B, N) int64; each thread builds
+    its cloud's distance matrix (no (B, N, N) tensor)."""
+    xs = x.detach().cpu().to(torch.float64).contiguous().numpy()
+    ys = y.detach().cpu().to(torch.float64).contiguous().numpy()
+    batch, n, _ = xs.shape
+    if batch == 0:
+        return np.zeros((0, n), dtype=np.int64)
+    settings = _numba_settings(rel_tol, scale_factor, 1_000_000, n)
+    return _solve_clouds(lambda b: _nb_auction_points(xs[b], ys[b], *settings), batch, settings[-1])
+
+
 class _AuctionState:
     """Flat auction bookkeeping: prices and owners per object key b*N + j, assignments per
     person key b*N + i (object keys), and a trash slot at index B*N for "no owner"."""
@@ -565,6 +871,8 @@ def _gauss_seidel_bids(
 
 
 def _auction_from_points(x: torch.Tensor, y: torch.Tensor, rel_tol: float) -> torch.Tensor:
+    if x.device.type == "cpu" and auction_cpu_path() == "numba":
+        return torch.from_numpy(_auction_numba_points(x, y, rel_tol))
     xs = x.detach().to(torch.float32)
     ys = y.detach().to(torch.float32)
     centroid = ys.mean(dim=1, keepdim=True)
