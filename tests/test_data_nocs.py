@@ -364,3 +364,37 @@ def test_hierarchy_is_unbatched_and_cached_per_model(fixture_root, tmp_path, mon
     assert again["hierarchy"] is first["hierarchy"] and calls == [(256, 3)]
     batch = collate([dataset[0], dataset[1]])
     assert batch["hierarchy"]["group"][1].shape == (2, 16, 4)
+
+
+def test_mask_background_blacks_out_everything_but_the_object(fixture_root, tmp_path):
+    root, _ = fixture_root
+    kwargs = dict(cache=tmp_path, n_points=0)
+    for index in range(3):
+        plain = NOCSDataset(root, "camera_train", **kwargs)[index]
+        masked = NOCSDataset(root, "camera_train", mask_background=True, **kwargs)[index]
+        inside = plain["mask"] > 0
+        assert 0 < int(inside.sum()) < inside.numel()
+        assert torch.all(masked["image"][:, ~inside] == 0)
+        assert torch.equal(masked["image"][:, inside], plain["image"][:, inside])
+        # The background was not black to begin with (the test would pass vacuously).
+        assert plain["image"][:, ~inside].abs().sum() > 0
+    # Also after colour jitter (applied first: the background stays exactly 0).
+    jittered = NOCSDataset(root, "camera_train", mask_background=True, augment=True, **kwargs)[0]
+    assert torch.all(jittered["image"][:, jittered["mask"] == 0] == 0)
+
+
+def test_the_model_config_decides_the_masking_of_every_split(fixture_root, tmp_path):
+    from glissando.errors import UserError
+    from glissando.model import GlissandoConfig
+    from glissando.train import build_dataset
+
+    root, _ = fixture_root
+    data_cfg = {"dataset": "nocs", "root": str(root)}
+    masked_cfg = GlissandoConfig.tiny().replace(input_masked=True)
+    for training in (True, False):
+        dataset = build_dataset(data_cfg, "camera_train", masked_cfg, training)
+        assert dataset.mask_background
+    plain = build_dataset(data_cfg, "camera_train", GlissandoConfig.tiny(), False)
+    assert not plain.mask_background
+    with pytest.raises(UserError, match="input_masked"):
+        build_dataset({"dataset": "objectron", "root": str(root)}, "train", masked_cfg, False)

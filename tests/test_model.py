@@ -644,3 +644,58 @@ def test_fast_inference_matches_the_model(name, tiny):
     assert fast.point_encoder is None
     # The original model is left as it was.
     assert model.point_encoder is not None
+
+
+def test_category_head_and_batch_norm_option(tiny):
+    """``num_categories`` adds logits from the pooled bottleneck; ``image_norm="batch"`` puts
+    BatchNorm in the U-Net only; both are off by default and validated."""
+    assert GlissandoNet(tiny).category_head is None
+    assert GlissandoNet(tiny)(**make_batch(tiny)).category_logits is None
+    config = tiny.replace(num_categories=6, image_norm="batch")
+    torch.manual_seed(0)
+    model = GlissandoNet(config)
+    unet_bn = [m for m in model.unet.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    rest_bn = [
+        m
+        for name, child in model.named_children()
+        if name != "unet"
+        for m in child.modules()
+        if isinstance(m, torch.nn.BatchNorm2d)
+    ]
+    assert unet_bn and not rest_bn
+    assert not [m for m in model.unet.modules() if isinstance(m, torch.nn.GroupNorm)]
+    batch = make_batch(config, b=3)
+    out = model(**batch)
+    assert out.category_logits.shape == (3, 6)
+    # The logits are a linear map of the globally pooled bottleneck.
+    model.eval()
+    out = model(**batch)
+    bottleneck = model.unet((batch["image"] - model.image_mean) / model.image_std).bottleneck
+    expected = model.category_head(bottleneck.mean(dim=(2, 3)))
+    torch.testing.assert_close(out.category_logits, expected)
+    # Initially near-uniform, and the head's gradient reaches the U-Net encoder.
+    model.train()
+    logits = model(**batch).category_logits
+    assert logits.abs().max() < 1.0
+    torch.nn.functional.cross_entropy(logits, torch.tensor([0, 1, 5])).backward()
+    assert model.unet.stem[0].weight.grad.abs().sum() > 0
+    with pytest.raises(UserError, match="image_norm"):
+        tiny.replace(image_norm="layer")
+    with pytest.raises(UserError, match="num_categories"):
+        tiny.replace(num_categories=-1)
+
+
+@pytest.mark.parametrize("to_decoder", [False, True])
+def test_category_probabilities_reach_the_decoder_only_when_asked(tiny, to_decoder):
+    config = tiny.replace(num_categories=4, category_to_decoder=to_decoder)
+    torch.manual_seed(0)
+    model = GlissandoNet(config).eval()
+    batch = make_batch(config, b=2)
+    image, K = batch["image"], batch["K_crop"]
+    with torch.no_grad():
+        before = model(image, K).points
+        model.category_head.bias.copy_(torch.tensor([5.0, -5.0, 0.0, 0.0]))
+        after = model(image, K).points
+    assert torch.equal(before, after) != to_decoder
+    with pytest.raises(UserError, match="category_to_decoder"):
+        tiny.replace(category_to_decoder=True)

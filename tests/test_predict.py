@@ -302,3 +302,33 @@ def test_real_nocs_image_and_instance_masks(predictor):
         box, crop = result.object_box, result.crop_box
         assert crop[0] <= box[0] and crop[1] <= box[1] and crop[2] >= box[2] and crop[3] >= box[3]
         assert np.isfinite(result.points_camera).all() and result.s > 0
+
+
+def test_models_trained_on_masked_crops_get_masked_crops(model, image):
+    """``config.input_masked``: pixels outside the mask become 0 in the crop (as the loaders do);
+    boxes alone warn; the unmasked model sees the background."""
+    import copy
+
+    from glissando.data.nocs import crop_and_resize_mask
+    from glissando.weights import weights_config
+
+    masked_model = copy.deepcopy(model)
+    masked_model.config = model.config.replace(input_masked=True)
+    masked = Predictor(masked_model, weights_config(masked_model.config, CATEGORIES))
+    plain = Predictor(model, weights_config(model.config, CATEGORIES))
+    mask = np.zeros((150, 200), dtype=bool)
+    mask[30:80, 50:70] = True
+    mask[40:50, 60:64] = False  # a hole: the background shows through it
+    (a,) = masked.predict(image, K_FULL, masks=mask)
+    (b,) = plain.predict(image, K_FULL, masks=mask)
+    h, w = model.config.image_size
+    inside = crop_and_resize_mask(mask, a.crop_box, (w, h)) > 0
+    assert 0 < inside.sum() < inside.size
+    assert np.all(a.crop[~inside] == 0) and np.all(a.crop[inside] == b.crop[inside])
+    assert np.abs(b.crop[~inside]).sum() > 0
+    crop_hwc, K_crop = a.crop, a.K_crop
+    expected = _forward(masked_model, crop_hwc, K_crop)
+    np.testing.assert_allclose(a.t, expected.translation[0].numpy(), atol=1e-6)
+    assert not np.allclose(a.points_canonical, b.points_canonical)
+    with pytest.warns(UserWarning, match="masked crops"):
+        masked.predict(image, K_FULL, boxes=[[49.5, 29.5, 69.5, 79.5]])

@@ -328,3 +328,26 @@ def test_decoupled_pose_loss_equals_the_paper_form_when_translation_and_scale_ar
     assert R.grad.abs().max() > 1e-3
     with pytest.raises(ValueError, match="loss.pose_form"):
         LossConfig(pose_form="split")
+
+
+def test_category_term_is_the_cross_entropy_of_one_based_ids_and_checks_its_inputs():
+    output = _fake_output(3, 8, 4, seed=11)
+    logits = torch.tensor([[2.0, 0.0, -1.0], [0.0, 0.0, 0.0], [-3.0, 1.0, 4.0]])
+    output.category_logits = logits
+    batch = {**_fake_batch(3, 8, seed=12), "category_id": torch.tensor([1, 3, 2])}
+    config = LossConfig(shape="chamfer", w_category=0.5)
+    terms = glissando_loss(output, batch, config)
+    # By hand: -log softmax(logits)[row, id - 1], averaged.
+    log_p = logits - torch.logsumexp(logits, dim=1, keepdim=True)
+    expected = -(log_p[0, 0] + log_p[1, 2] + log_p[2, 1]) / 3
+    torch.testing.assert_close(terms["category"], expected)
+    without = glissando_loss(output, batch, LossConfig(shape="chamfer"))
+    assert float(without["category"]) == 0.0
+    torch.testing.assert_close(terms["loss"] - without["loss"], 0.5 * expected)
+    with pytest.raises(ValueError, match=r"category_id must be in 1\.\.3"):
+        glissando_loss(output, {**batch, "category_id": torch.tensor([1, 4, 2])}, config)
+    with pytest.raises(ValueError, match="model.num_categories"):
+        output.category_logits = None
+        glissando_loss(output, batch, config)
+    with pytest.raises(ValueError, match="loss.w_category"):
+        LossConfig(w_category=-1.0)

@@ -57,6 +57,7 @@ OBJECT_METRICS = {
     "trans_err_cm": False,
     "acc_10deg10cm": True,
     "scale_err_pct": False,
+    "category_acc": True,  # only for models with the auxiliary category head
 }
 
 
@@ -116,6 +117,11 @@ def predict_dataset(
                 "t_pred": output.translation.float().cpu().numpy(),
                 "s_pred": output.scale.float().reshape(-1).cpu().numpy(),
             }
+            if output.category_logits is not None:
+                # The auxiliary category head's guess (1-based id), scored as category_acc.
+                pred["category_pred_id"] = (
+                    (output.category_logits.argmax(dim=1) + 1).cpu().numpy().astype(int)
+                )
             B = pred["R_pred"].shape[0]
             for i in range(B):
                 record = {k: v[i] for k, v in pred.items()}
@@ -172,6 +178,8 @@ def object_metrics(records: list[dict[str, Any]]) -> None:
         record["trans_err_cm"] = trans
         record["acc_10deg10cm"] = float(rot < 10.0 and trans < 10.0)
         record["scale_err_pct"] = 100.0 * abs(record["s_pred"] / record["s"] - 1.0)
+        if "category_pred_id" in record:
+            record["category_acc"] = float(int(record["category_pred_id"]) == record["category_id"])
         if has_points:
             record["chamfer_x1000"] = float(chamfer[i])
             gt_posed = _posed(record["points"], record["R"], record["t"], record["s"])
@@ -551,6 +559,16 @@ def write_report(
     )
     lines.append("## Overall (paper Table 3 layout)\n")
     lines.append(_overall_table(methods))
+    heads = {
+        name: per_category["overall"]["category_acc"]
+        for name, per_category in methods.items()
+        if "category_acc" in per_category.get("overall", {})
+    }
+    for name, accuracy in heads.items():
+        lines.append(
+            f"\nCategory accuracy of {name}'s auxiliary category head (not in the paper; mean "
+            f"over categories): {format_value(accuracy, 'pct')}.\n"
+        )
     lines.append("\n## Per category (paper Tables 1-2 layout)\n")
     lines.append(_method_tables(methods, categories))
     lines.append(

@@ -48,6 +48,8 @@ class LossConfig:
     w_kld: float = 100.0
     w_pose: float = 100.0
     w_scale: float = 10.0
+    # Auxiliary category cross-entropy (not in the paper; needs model.num_categories > 0).
+    w_category: float = 0.0
     symmetry: str = "canonicalize"
     pose_form: str = "coupled"
 
@@ -60,7 +62,7 @@ class LossConfig:
             raise ValueError(
                 f"loss.symmetry must be one of {SYMMETRY_MODES}, got {self.symmetry!r}"
             )
-        for name in ("w_shape", "w_kld", "w_pose", "w_scale"):
+        for name in ("w_shape", "w_kld", "w_pose", "w_scale", "w_category"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"loss.{name} must be a finite number >= 0, got {value!r}")
@@ -193,6 +195,25 @@ def log_scale_loss(s_pred: torch.Tensor, s_gt: torch.Tensor) -> torch.Tensor:
     return (torch.log(s_pred.clamp_min(1e-8)) - torch.log(s_gt.clamp_min(1e-8))).abs()
 
 
+def category_loss(logits: torch.Tensor | None, category_id: torch.Tensor | None) -> torch.Tensor:
+    """Mean cross-entropy of ``logits (B, C)`` against 1-based ``category_id (B,)`` (class =
+    id - 1), in nats."""
+    if logits is None:
+        raise ValueError(
+            "loss.w_category > 0 needs the model's category head: set model.num_categories to "
+            "the number of categories (NOCS: 6)"
+        )
+    if category_id is None:
+        raise ValueError("loss.w_category > 0 needs 'category_id' in the batch")
+    target = torch.as_tensor(category_id, device=logits.device).long().reshape(-1) - 1
+    if target.numel() and (int(target.min()) < 0 or int(target.max()) >= logits.shape[1]):
+        raise ValueError(
+            f"category_id must be in 1..{logits.shape[1]} (model.num_categories), got ids "
+            f"{sorted(set((target + 1).tolist()))}"
+        )
+    return torch.nn.functional.cross_entropy(logits.float(), target)
+
+
 def shape_loss(pred: torch.Tensor, gt: torch.Tensor, kind: str, emd_method: str) -> torch.Tensor:
     """Shape loss between canonical clouds ``pred (B,N,3)`` and ``gt (B,M,3)``: ``(B,)``.
 
@@ -222,14 +243,16 @@ def glissando_loss(
     Args:
         output: a :class:`glissando.model.GlissandoOutput` (``points (B,N,3)``, ``rotation
             (B,3,3)``, ``translation (B,3)`` m, ``scale (B,)`` m, ``mu``/``logvar`` ``(B,D)`` or
-            None).
+            None, ``category_logits (B,C)`` or None).
         batch: a collated batch (docs/internals.md): ``points`` (canonical GT, optional when the
-            shape loss is off and ``pose_points`` is given), ``R``, ``t``, ``s``, ``symmetric``.
+            shape loss is off and ``pose_points`` is given), ``R``, ``t``, ``s``, ``symmetric``;
+            ``category_id`` (1-based) when the category term is on.
         config: weights and switches.
 
     Returns:
         dict of scalar tensors: ``loss`` (weighted total), ``shape``, ``kld``, ``pose`` (metres),
-        ``scale`` (log units); each term is the batch mean, unweighted.
+        ``scale`` (log units), ``category`` (cross-entropy, nats; 0 when off); each term is the
+        batch mean, unweighted.
     """
     pred_points = output.points.float()
     R_pred = output.rotation.float()
@@ -263,10 +286,14 @@ def glissando_loss(
             gt_points, R_pred, t_pred, s_pred, R_target, t_gt, s_gt
         ).mean()
     terms["scale"] = log_scale_loss(s_pred, s_gt).mean()
+    terms["category"] = zero
+    if config.w_category > 0:
+        terms["category"] = category_loss(output.category_logits, batch.get("category_id"))
     total = (
         config.w_shape * terms["shape"]
         + config.w_kld * terms["kld"]
         + config.w_pose * terms["pose"]
         + config.w_scale * terms["scale"]
+        + config.w_category * terms["category"]
     )
     return {"loss": total, **terms}

@@ -556,7 +556,9 @@ class Predictor:
             image: the full image (see :func:`load_image`: path, PIL, numpy, torch).
             K: its intrinsics, (3, 3) or (fx, fy, cx, cy) in pixels (pixel centres at integers).
             masks: one (H, W) mask, an (M, H, W) stack, or a list of masks / mask files (nonzero =
-                object); each must match the image size and be non-empty.
+                object); each must match the image size and be non-empty. For a model trained
+                on masked crops (``config.input_masked``) the pixels outside the mask are set to
+                0, as in training.
             boxes: (4,) or (M, 4) ``(x0, y0, x1, y1)`` pixel-edge boxes inside the image (half a
                 pixel of overhang is clipped). Give masks or boxes, not both; with neither, the
                 whole image is one object (for images that already are object crops).
@@ -574,8 +576,10 @@ class Predictor:
             raise UserError("predict: pass masks or boxes, not both")
         from glissando import geometry
 
+        object_masks = None
         if masks is not None:
-            object_boxes = [geometry.mask_box(m) for m in _collect_masks(masks, (height, width))]
+            object_masks = _collect_masks(masks, (height, width))
+            object_boxes = [geometry.mask_box(m) for m in object_masks]
         elif boxes is not None:
             object_boxes = _collect_boxes(boxes, (height, width))
         else:
@@ -590,6 +594,19 @@ class Predictor:
         out_h, out_w = self.config.image_size
         crop_boxes = [model_crop_box(b, self.crop_margin, (out_h, out_w)) for b in object_boxes]
         crops = np.stack([_crop(pixels, b, (out_w, out_h)) for b in crop_boxes])
+        if getattr(self.config, "input_masked", False):
+            # The model was trained on crops with a black background (the paper's input).
+            if object_masks is not None:
+                from glissando.data.nocs import crop_and_resize_mask
+
+                for crop, mask, box in zip(crops, object_masks, crop_boxes):
+                    crop *= crop_and_resize_mask(mask, box, (out_w, out_h))[:, :, None]
+            elif boxes is not None:
+                warnings.warn(
+                    "predict: this model was trained on masked crops (config input_masked); "
+                    "with boxes the background stays in the crop and accuracy drops: pass masks",
+                    stacklevel=2,
+                )
         K_crops = np.stack([geometry.crop_intrinsics(K, b, (out_w, out_h)) for b in crop_boxes])
         outputs = self.run_crops(crops.transpose(0, 3, 1, 2), K_crops)
 

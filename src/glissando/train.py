@@ -67,6 +67,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "w_kld": 100.0,
         "w_pose": 100.0,
         "w_scale": 10.0,
+        "w_category": 0.0,  # auxiliary category cross-entropy (needs model.num_categories)
         "symmetry": "canonicalize",
         "pose_form": "coupled",  # coupled (the paper's per-point loss) | decoupled
     },
@@ -88,6 +89,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "strategy": "auto",
         "precision": "32-true",
         "gradient_clip_val": None,
+        "sync_batchnorm": False,  # DDP: global BatchNorm statistics (model.image_norm=batch)
         "log_every_n_steps": 10,
         "checkpoint_every_n_steps": 500,
         "val_every_n_epochs": 1,
@@ -385,6 +387,8 @@ def _dataset_kwargs(factory, data_cfg: Mapping, split: str, model_config, traini
         "categories": data_cfg.get("categories"),
         "occlusion": data_cfg.get("occlusion"),
         "augment": bool(data_cfg.get("augment")) and training,
+        # The model's input convention, so training, evaluation and prediction agree.
+        "mask_background": bool(getattr(model_config, "input_masked", False)) or None,
     }
     needs_hierarchy = model_config is not None and getattr(model_config, "point_encoder", True)
     if data_cfg.get("hierarchy_in_workers") and needs_hierarchy and training:
@@ -396,6 +400,11 @@ def _dataset_kwargs(factory, data_cfg: Mapping, split: str, model_config, traini
     except (TypeError, ValueError):
         return {k: v for k, v in wanted.items() if v is not None}
     accepts_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    if wanted["mask_background"] and not (accepts_any or "mask_background" in parameters):
+        raise UserError(
+            f"model.input_masked=true, but the {data_cfg.get('dataset')!r} loader has no object "
+            "masks to blank the background with; set model.input_masked=false"
+        )
     return {k: v for k, v in wanted.items() if v is not None and (accepts_any or k in parameters)}
 
 
@@ -820,6 +829,11 @@ def _module_class():
             metrics["val/acc_10deg10cm"] = ((rot < 10) & (trans < 10)).float().mean()
             scale_ratio = output.scale.float() / batch["s"].float().reshape(-1)
             metrics["val/scale_err_pct"] = 100.0 * (scale_ratio - 1).abs().mean()
+            if output.category_logits is not None and "category_id" in batch:
+                predicted_id = output.category_logits.argmax(dim=1) + 1
+                metrics["val/category_acc"] = (
+                    (predicted_id == batch["category_id"].reshape(-1)).float().mean()
+                )
             self.log_dict(
                 metrics, on_step=False, on_epoch=True, batch_size=batch_size, sync_dist=True
             )
@@ -1194,6 +1208,7 @@ def fit(
         max_epochs=trainer_cfg["max_epochs"],
         max_steps=trainer_cfg["max_steps"],
         gradient_clip_val=trainer_cfg["gradient_clip_val"],
+        sync_batchnorm=bool(trainer_cfg["sync_batchnorm"]),
         log_every_n_steps=trainer_cfg["log_every_n_steps"],
         check_val_every_n_epoch=trainer_cfg["val_every_n_epochs"],
         limit_val_batches=trainer_cfg["limit_val_batches"],

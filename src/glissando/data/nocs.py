@@ -637,6 +637,8 @@ class NOCSDataset(_TorchDataset):
         augment: training augmentation on (colour jitter and crop-box jitter; off by default).
         color_jitter: max relative brightness / contrast / saturation change when augmenting.
         box_jitter: max crop-centre shift and relative size change (fractions of the box side).
+        mask_background: set every pixel outside the object's visible mask to 0 (black), after
+            colour jitter: the paper's input, "images with foreground objects masked".
         occlusion: None or one of ``"top", "bottom", "left", "right", "centre"``: a black block of
             1/3 of the crop's width (left/right/centre) and/or height (top/bottom/centre) is
             blanked in the image and in the visible mask (evaluation's occlusion study).
@@ -660,6 +662,7 @@ class NOCSDataset(_TorchDataset):
         augment: bool = False,
         color_jitter: float = 0.2,
         box_jitter: float = 0.1,
+        mask_background: bool = False,
         occlusion: str | None = None,
         spd_filter: bool = True,
         use_spd_labels: bool = True,
@@ -699,6 +702,7 @@ class NOCSDataset(_TorchDataset):
         self.augment = augment
         self.color_jitter = float(color_jitter)
         self.box_jitter = float(box_jitter)
+        self.mask_background = bool(mask_background)
         self.occlusion = "centre" if occlusion == "center" else occlusion
         self.strict = strict
         self.cache = cache
@@ -796,6 +800,8 @@ class NOCSDataset(_TorchDataset):
         )
         if rng is not None and self.color_jitter > 0:
             image = jitter_colors(image, rng, self.color_jitter)
+        if self.mask_background:
+            image = image * visible[:, :, None]
         if self.occlusion is not None:
             occlude(image, visible, self.occlusion)
         K_crop = geometry.crop_intrinsics(np.asarray(record["K"]), crop_box, size)

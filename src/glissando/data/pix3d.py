@@ -177,6 +177,7 @@ class Pix3DDataset(_TorchDataset):
         categories: keep only these categories.
         cache: cache folder override for the sampled clouds.
         hierarchy: as in :class:`glissando.data.nocs.NOCSDataset`.
+        mask_background: pixels outside the object mask set to 0 (the paper's masked input).
     """
 
     def __init__(
@@ -191,8 +192,10 @@ class Pix3DDataset(_TorchDataset):
         cache: str | os.PathLike | None = None,
         hierarchy: dict[str, list] | None = None,
         strict: bool = False,
+        mask_background: bool = False,
     ):
         self.root = Path(root)
+        self.mask_background = bool(mask_background)
         index = index_pix3d(root, split_file)
         if strict:
             raise_first_problem(self.root, index["problems"])
@@ -256,6 +259,8 @@ class Pix3DDataset(_TorchDataset):
         box = aspect_box(geometry.mask_box(mask), self.margin, width / height)
         image = crop_and_resize_u8(color, box, self.image_size)
         visible = crop_and_resize_mask(mask, box, self.image_size)
+        if self.mask_background:
+            image = image * visible[:, :, None]
         K_crop = geometry.crop_intrinsics(np.asarray(record["K"]), box, self.image_size)
         sample: dict[str, Any] = {
             **crop_and_pose_tensors(image, K_crop, record),

@@ -26,6 +26,7 @@ from typing import Any
 from glissando.errors import UserError
 
 POSE_HEAD_MODES = ("decoder", "image", "none", "joint")
+IMAGE_NORMS = ("group", "batch")
 
 # Number of U-Net encoder (and decoder) groups. Fixed by the architecture: the feature transforms
 # take Feature 1-4 from decoder groups 2-5 and pair them with SA levels 1-4.
@@ -57,10 +58,26 @@ class GlissandoConfig:
         0.406,
     )  # per-channel, applied in forward
     image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    # The input convention: True = pixels outside the object's mask are black (0), as in the
+    # paper ("input images with foreground objects masked"). The model does not mask; the loaders
+    # (data.mask_background) and the Predictor (given masks) read this field so that training,
+    # evaluation and prediction see the same kind of crop.
+    input_masked: bool = False
 
     # --- RGB U-Net ------------------------------------------------------------------------------
     # Stem width; encoder group i (1..5) has unet_base_channels * 2**i output channels.
     unet_base_channels: int = 16
+    # Normalisation in the U-Net: "group" (the default everywhere, batch-size independent) or
+    # "batch" (BatchNorm2d: measured to learn the category faster from scratch at batch 32 on
+    # the demo data; docs/model.md). Under DDP set trainer.sync_batchnorm for global statistics.
+    image_norm: str = "group"
+    # Auxiliary category classifier (not in the paper): a linear layer on the globally pooled
+    # U-Net bottleneck giving ``num_categories`` logits (class = category_id - 1); 0 = none.
+    # Trained with loss.w_category; it gives the image encoder a direct category signal.
+    num_categories: int = 0
+    # With the category head: the head's class probabilities join z at the point decoder's
+    # input (its first FC layer otherwise sees only z, which is 0 at inference).
+    category_to_decoder: bool = False
 
     # --- point-cloud VAE encoder (PointNet++, training only) -----------------------------------
     latent_dim: int = 256
@@ -136,6 +153,23 @@ class GlissandoConfig:
         _check_positive("num_points", self.num_points)
         _check_positive("latent_dim", self.latent_dim)
         _check_positive("unet_base_channels", self.unet_base_channels)
+        if self.image_norm not in IMAGE_NORMS:
+            raise UserError(
+                f"GlissandoConfig.image_norm must be one of {IMAGE_NORMS}, got {self.image_norm!r}"
+            )
+        if (
+            not isinstance(self.num_categories, int)
+            or isinstance(self.num_categories, bool)
+            or self.num_categories < 0
+        ):
+            raise UserError(
+                "GlissandoConfig.num_categories must be an int >= 0 (0 = no category head), "
+                f"got {self.num_categories!r}"
+            )
+        if self.category_to_decoder and self.num_categories == 0:
+            raise UserError(
+                "GlissandoConfig.category_to_decoder needs the category head: set num_categories"
+            )
         if len(self.image_mean) != 3 or len(self.image_std) != 3:
             raise UserError("GlissandoConfig.image_mean and image_std must have 3 values (RGB)")
         if any(s <= 0 for s in self.image_std):

@@ -51,7 +51,9 @@ class GlissandoOutput(NamedTuple):
     - ``quaternion (B, 4)``: unit, ``xyzw``, ``w >= 0``; ``rotation (B, 3, 3)`` the same rotation;
     - ``translation (B, 3)``: object centre in the camera frame, metres;
     - ``scale (B,)``: bbox diagonal, metres; so ``x_cam = scale * rotation @ x_can + translation``;
-    - ``mu, logvar (B, latent_dim)``: the VAE posterior when the encoder ran, else None.
+    - ``mu, logvar (B, latent_dim)``: the VAE posterior when the encoder ran, else None;
+    - ``category_logits (B, num_categories)``: the auxiliary category classifier's logits (class
+      ``k`` is ``category_id = k + 1``) when `GlissandoConfig.num_categories` > 0, else None.
     """
 
     points: torch.Tensor
@@ -61,6 +63,7 @@ class GlissandoOutput(NamedTuple):
     scale: torch.Tensor
     mu: torch.Tensor | None
     logvar: torch.Tensor | None
+    category_logits: torch.Tensor | None = None
 
 
 class GlissandoNet(nn.Module):
@@ -71,6 +74,7 @@ class GlissandoNet(nn.Module):
         if not isinstance(config, GlissandoConfig):
             raise TypeError(f"GlissandoNet expects a GlissandoConfig, got {type(config).__name__}")
         self.config = config
+        explicit_norm = norm_layer
         norm_layer = norm_layer or group_norm_factory(
             config.gn_max_groups, config.gn_min_group_channels
         )
@@ -80,7 +84,15 @@ class GlissandoNet(nn.Module):
         self.register_buffer(
             "image_std", torch.tensor(config.image_std, dtype=torch.float32).view(1, 3, 1, 1)
         )
-        self.unet = UNet(config.unet_base_channels, norm_layer)
+        # The U-Net's normalisation may differ from the rest (config.image_norm); an explicit
+        # norm_layer argument overrides both.
+        image_norm_layer = norm_layer
+        if explicit_norm is None and config.image_norm == "batch":
+            image_norm_layer = nn.BatchNorm2d
+        self.unet = UNet(config.unet_base_channels, image_norm_layer)
+        self.category_head: nn.Linear | None = None
+        if config.num_categories > 0:
+            self.category_head = nn.Linear(self.unet.bottleneck_channels, config.num_categories)
         feature_channels = config.feature_channels()
 
         # Decoder-side transform: one module per Feature 1..4.
@@ -100,7 +112,11 @@ class GlissandoNet(nn.Module):
             for layer, j in DECODER_LAYER_TO_FEATURE.items():
                 decoder_extra[layer - 1] = config.transform_dims[j]
         self.point_decoder = PointDecoder(
-            config.latent_dim, config.decoder_fc, decoder_extra, config.num_points, norm_layer
+            config.latent_dim + (config.num_categories if config.category_to_decoder else 0),
+            config.decoder_fc,
+            decoder_extra,
+            config.num_points,
+            norm_layer,
         )
 
         self.point_encoder: PointCloudEncoder | None = None
@@ -144,6 +160,10 @@ class GlissandoNet(nn.Module):
             self.pose_heads.reset_output_layers()
         if self.scale_head is not None:
             self.scale_head.reset_output_layers()
+        if self.category_head is not None:
+            # Near-uniform initial class probabilities (cross-entropy starts at log C).
+            nn.init.normal_(self.category_head.weight, 0.0, 0.01)
+            nn.init.zeros_(self.category_head.bias)
 
     # ------------------------------------------------------------------------------------------
     def _check_inputs(self, image: torch.Tensor, K_crop: torch.Tensor) -> None:
@@ -305,6 +325,12 @@ class GlissandoNet(nn.Module):
         else:
             z = image.new_zeros(b, cfg.latent_dim)
 
+        category_logits = None
+        if self.category_head is not None:
+            category_logits = self.category_head(unet.bottleneck.mean(dim=(2, 3)))
+            if cfg.category_to_decoder:
+                z = torch.cat([z, torch.softmax(category_logits, dim=1)], dim=1)
+
         extras: list[torch.Tensor | None] = [None] * 4
         if self.decoder_transforms is not None:
             for layer, j in DECODER_LAYER_TO_FEATURE.items():
@@ -340,6 +366,7 @@ class GlissandoNet(nn.Module):
             scale=scale_pred,
             mu=mu,
             logvar=logvar,
+            category_logits=category_logits,
         )
 
     # ------------------------------------------------------------------------------------------

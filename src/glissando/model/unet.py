@@ -77,7 +77,7 @@ def init_weights(module: nn.Module) -> None:
     """The model's documented initialisation, applied to every submodule:
 
     - conv / transposed conv / hidden FC: Kaiming normal, fan-in, ReLU gain; biases 0;
-    - GroupNorm: weight 1, bias 0.
+    - GroupNorm / BatchNorm: weight 1, bias 0.
 
     Output layers (point FC, pose/scale heads, mu/logvar) re-initialise themselves afterwards with
     small weights and meaningful biases (see their modules).
@@ -94,7 +94,7 @@ def init_weights(module: nn.Module) -> None:
             nn.init.normal_(m.weight, 0.0, std)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
-        elif isinstance(m, nn.GroupNorm):
+        elif isinstance(m, nn.GroupNorm | nn.BatchNorm2d):
             if m.affine:
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
