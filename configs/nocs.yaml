@@ -6,6 +6,11 @@ name: nocs
 seed: 0
 model:
   preset: paper            # GlissandoConfig.paper(); any GlissandoConfig field may follow here
+  # The paper's input: crops with the background masked out ("our model requires input
+  # images with foreground objects masked", paper section "Qualitative Results on Objectron
+  # Dataset"; NOCS crops are cut "using the ground truth mask"); the loaders blank it with the
+  # object's mask, the Predictor with the masks it is given.
+  input_masked: true
 data:
   dataset: nocs
   root: data/NOCS

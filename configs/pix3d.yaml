@@ -5,6 +5,11 @@ name: pix3d
 seed: 0
 model:
   preset: pix3d            # GlissandoConfig.pix3d(): (H, W) = (192, 256) crops, 10,000 points
+  # The paper's input: crops with the background masked out ("our model requires input
+  # images with foreground objects masked", paper section "Qualitative Results on Objectron
+  # Dataset"; NOCS crops are cut "using the ground truth mask"); the loaders blank it with the
+  # object's mask, the Predictor with the masks it is given.
+  input_masked: true
 data:
   dataset: pix3d
   root: data/pix3d

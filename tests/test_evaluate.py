@@ -282,3 +282,23 @@ def test_evaluate_rejects_bad_arguments(tmp_path):
         )
         == 2
     )
+
+
+def test_model_variant_names_the_switches_that_differ_from_the_paper():
+    from glissando.evaluate import model_variant
+    from glissando.model import GlissandoConfig
+
+    paper = GlissandoConfig.paper()
+    assert model_variant(paper) == "Glissando-Net as in the paper, unmasked crops"
+    text = model_variant(
+        paper.replace(
+            point_encoder=False,
+            input_masked=True,
+            num_categories=6,
+            category_to_decoder=True,
+            image_norm="batch",
+        )
+    )
+    for words in ("Glissando-Net*", "category head feeding the point decoder", "batch norm"):
+        assert words in text
+    assert "masked input crops" in text and "unmasked" not in text

@@ -443,7 +443,9 @@ def baseline_records(
     """Ground truth of ``records`` with the baseline's predictions in place of the model's."""
     out = []
     for record in records:
-        row = {k: v for k, v in record.items() if k not in ("image",)}
+        # The baseline's row keeps only ground truth: the model's predictions (including its
+        # category head's guess) are replaced or dropped.
+        row = {k: v for k, v in record.items() if k not in ("image", "category_pred_id")}
         row.update(baseline.predict({**record, "image_size": image_size_wh}))
         out.append(row)
     return out
@@ -536,6 +538,32 @@ def _map_columns(result: Mapping) -> dict[str, float]:
     return flat
 
 
+def model_variant(config) -> str:
+    """What the evaluated "Glissando-Net" is, in words: the paper's network or which of the
+    documented switches differ (``GlissandoConfig`` fields; docs/model.md)."""
+    if config is None:
+        return "unknown"
+    parts = []
+    if not getattr(config, "point_encoder", True):
+        parts.append("Glissando-Net* (no point-cloud encoder)")
+    if not getattr(config, "encoder_transform", True):
+        parts.append("DisEn")
+    if not getattr(config, "decoder_transform", True):
+        parts.append("DisDe")
+    if getattr(config, "pose_head", "decoder") != "decoder":
+        parts.append(f"pose head {config.pose_head}")
+    if getattr(config, "num_categories", 0):
+        to_decoder = " feeding the point decoder" if config.category_to_decoder else ""
+        parts.append(f"auxiliary category head{to_decoder} (not in the paper)")
+    if getattr(config, "image_norm", "group") != "group":
+        parts.append(f"{config.image_norm} norm in the U-Net (not in the paper)")
+    masked = getattr(config, "input_masked", False)
+    parts.append("masked input crops" if masked else "unmasked crops")
+    if len(parts) == 1:
+        return f"Glissando-Net as in the paper, {parts[0]}"
+    return ", ".join(parts)
+
+
 def write_report(
     out_dir: Path,
     summary: Mapping[str, Any],
@@ -557,6 +585,8 @@ def write_report(
         "categories**. Chamfer x1000 is squared-distance, two directions summed, on "
         "NOCS-normalised canonical shapes.\n"
     )
+    if summary.get("model_variant"):
+        lines.append(f"Model: {summary['model_variant']}.\n")
     lines.append("## Overall (paper Table 3 layout)\n")
     lines.append(_overall_table(methods))
     heads = {
@@ -792,6 +822,7 @@ def evaluate(
         "objects": len(records),
         "skipped": skipped,
         "seconds": time.perf_counter() - start,
+        "model_variant": model_variant(model_config),
     }
     metrics_out = {
         "summary": summary,
