@@ -47,7 +47,15 @@ def tiny_overrides(root: Path, **extra) -> list[str]:
         "loss.w_pose": 100.0,
         "loss.w_scale": 10.0,
         "loss.pose_form": "coupled",
+        "loss.rotation_weight": 1.0,
+        "loss.w_category": 0.0,
         "data.augment": False,
+        # ... and the paper's network (the demo trains Glissando-Net* with extras).
+        "model.point_encoder": True,
+        "model.input_masked": False,
+        "model.image_norm": "group",
+        "model.num_categories": 0,
+        "model.category_to_decoder": False,
     }
     values.update(extra)
     return [f"{k}={v}" for k, v in values.items()]

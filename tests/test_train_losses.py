@@ -326,6 +326,20 @@ def test_decoupled_pose_loss_equals_the_paper_form_when_translation_and_scale_ar
     far = t_gt + torch.tensor([[5.0, 0.0, 0.0]] * 3, dtype=torch.float64)
     decoupled_pose_loss(points, R, far, R_gt, t_gt, s_gt).sum().backward()
     assert R.grad.abs().max() > 1e-3
+    # rotation_weight scales the rotation part only.
+    torch.testing.assert_close(
+        decoupled_pose_loss(points, R_pred, t_gt + offset, R_gt, t_gt, s_gt, rotation_weight=3.0),
+        3.0 * coupled + 0.5,
+        rtol=0,
+        atol=1e-5,
+    )
+    output, batch = _fake_output(2, 8, 4, seed=3), _fake_batch(2, 8, seed=4)
+    base = dict(shape="chamfer", pose_form="decoupled")
+    one = glissando_loss(output, batch, LossConfig(**base))["pose"]
+    two = glissando_loss(output, batch, LossConfig(**base, rotation_weight=2.0))["pose"]
+    assert float(two) > float(one)
+    with pytest.raises(ValueError, match="loss.rotation_weight"):
+        LossConfig(rotation_weight=-1.0)
     with pytest.raises(ValueError, match="loss.pose_form"):
         LossConfig(pose_form="split")
 

@@ -445,7 +445,11 @@ def baseline_records(
     for record in records:
         # The baseline's row keeps only ground truth: the model's predictions (including its
         # category head's guess) are replaced or dropped.
-        row = {k: v for k, v in record.items() if k not in ("image", "category_pred_id")}
+        row = {
+            k: v
+            for k, v in record.items()
+            if k not in ("image", "category_pred_id", "category_acc")
+        }
         row.update(baseline.predict({**record, "image_size": image_size_wh}))
         out.append(row)
     return out

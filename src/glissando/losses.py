@@ -50,6 +50,8 @@ class LossConfig:
     w_scale: float = 10.0
     # Auxiliary category cross-entropy (not in the paper; needs model.num_categories > 0).
     w_category: float = 0.0
+    # pose_form="decoupled" only: factor on the rotation part of the pose term.
+    rotation_weight: float = 1.0
     symmetry: str = "canonicalize"
     pose_form: str = "coupled"
 
@@ -62,7 +64,7 @@ class LossConfig:
             raise ValueError(
                 f"loss.symmetry must be one of {SYMMETRY_MODES}, got {self.symmetry!r}"
             )
-        for name in ("w_shape", "w_kld", "w_pose", "w_scale", "w_category"):
+        for name in ("w_shape", "w_kld", "w_pose", "w_scale", "w_category", "rotation_weight"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"loss.{name} must be a finite number >= 0, got {value!r}")
@@ -162,20 +164,25 @@ def per_point_pose_loss_naive(points, R_pred, t_pred, s_pred, R_gt, t_gt, s_gt) 
     return torch.stack(losses)
 
 
-def decoupled_pose_loss(points, R_pred, t_pred, R_gt, t_gt, s_gt) -> torch.Tensor:
+def decoupled_pose_loss(
+    points, R_pred, t_pred, R_gt, t_gt, s_gt, rotation_weight: float = 1.0
+) -> torch.Tensor:
     """Per-point loss with rotation and translation separated, metres: ``(B,)``.
 
-    ``mean_n || s (R_pred - R_gt) x_n || + || t_pred - t_gt ||``: equal to
+    ``rotation_weight * mean_n || s (R_pred - R_gt) x_n || + || t_pred - t_gt ||`` (with the
+    default ``rotation_weight = 1``: equal to
     :func:`per_point_pose_loss` when the translation and scale are right, but the rotation's
     gradient no longer vanishes while the translation is far off. (With the coupled form, a
     translation error larger than the object makes every point's error direction nearly the
     same, and since the canonical points are centred the rotation gradient averages to ~0; in a
     single crop the depth error from the unobservable metric size is such an error.) The scale is
-    then supervised by the log-scale term alone.
+    then supervised by the log-scale term alone. ``rotation_weight`` > 1 favours the rotation
+    part: the translation part keeps an irreducible error (the metric size, hence the depth, is
+    ambiguous in a crop) whose unit-norm gradient is noise for the shared features.
     """
     rotation = per_point_pose_loss(points, R_pred, t_gt, s_gt, R_gt, t_gt, s_gt)
     translation = torch.sqrt((t_pred - t_gt).pow(2).sum(dim=-1) + 1e-12)
-    return rotation + translation
+    return rotation_weight * rotation + translation
 
 
 def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
@@ -280,7 +287,9 @@ def glissando_loss(
         terms["kld"] = zero
     R_target = target_rotation(R_gt, batch.get("symmetric"), config.symmetry)
     if config.pose_form == "decoupled":
-        terms["pose"] = decoupled_pose_loss(gt_points, R_pred, t_pred, R_target, t_gt, s_gt).mean()
+        terms["pose"] = decoupled_pose_loss(
+            gt_points, R_pred, t_pred, R_target, t_gt, s_gt, config.rotation_weight
+        ).mean()
     else:
         terms["pose"] = per_point_pose_loss(
             gt_points, R_pred, t_pred, s_pred, R_target, t_gt, s_gt

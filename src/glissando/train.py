@@ -70,6 +70,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "w_category": 0.0,  # auxiliary category cross-entropy (needs model.num_categories)
         "symmetry": "canonicalize",
         "pose_form": "coupled",  # coupled (the paper's per-point loss) | decoupled
+        "rotation_weight": 1.0,  # decoupled only: factor on the rotation part
     },
     "optim": {
         "optimizer": "adam",  # adam | adamw | sgd
