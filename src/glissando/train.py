@@ -676,6 +676,20 @@ def rotation_errors_deg(R_pred, R_gt, symmetric):
     return torch.where(symmetric.to(R_pred.device), axis, geodesic)
 
 
+def training_forward(model, batch: Mapping):
+    """The network's training-mode call on a collated batch: the image and ``K_crop`` plus the
+    ground-truth cloud, pose and (optional) precomputed point hierarchy."""
+    return model(
+        batch["image"],
+        batch["K_crop"],
+        points=batch.get("points"),
+        rotation=batch["R"],
+        translation=batch["t"],
+        scale=batch["s"],
+        hierarchy=batch.get("hierarchy"),
+    )
+
+
 def make_lightning_module(hparams: Mapping):
     """Build the LightningModule (a function so that importing this file does not import torch)."""
     return _module_class()(**hparams)
@@ -717,15 +731,7 @@ def _module_class():
         # -- steps ----------------------------------------------------------------------------
         def forward(self, batch: Mapping, training: bool):
             if training:
-                return self.model(
-                    batch["image"],
-                    batch["K_crop"],
-                    points=batch.get("points"),
-                    rotation=batch["R"],
-                    translation=batch["t"],
-                    scale=batch["s"],
-                    hierarchy=batch.get("hierarchy"),
-                )
+                return training_forward(self.model, batch)
             return self.model(batch["image"], batch["K_crop"])
 
         def _world_size(self) -> int:
