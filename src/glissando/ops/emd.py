@@ -57,6 +57,10 @@ _STALL_ROUNDS = 50
 # Vectorised rounds reading at most this many cost entries use full rows (cheap and exact).
 _DENSE_ENTRIES = 1 << 16
 _METHODS = ("auction", "exact")
+# Every auction path floors eps at this fraction of the largest cost (float32 prices in the
+# vectorised paths stay meaningful; below it the clouds nearly coincide and the bound is not
+# proved).
+_EPS_FLOOR = 1e-5
 _CPU_PATHS = ("numba", "numpy")
 
 
@@ -90,18 +94,24 @@ def _exact_one(cost: np.ndarray) -> np.ndarray:
     return perm
 
 
+def _map_on_threads(function, items) -> list:
+    """``[function(item) for item in items]`` on a thread pool of up to ``os.cpu_count()``
+    threads (the per-cloud solvers release the GIL: scipy's LSAP and the numba kernels)."""
+    items = list(items)
+    workers = min(len(items), os.cpu_count() or 1)
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            return list(pool.map(function, items))
+    return [function(item) for item in items]
+
+
 def _exact_assignment(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     from scipy.spatial.distance import cdist
 
     xs = x.detach().cpu().to(torch.float64).numpy()
     ys = y.detach().cpu().to(torch.float64).numpy()
     costs = [cdist(xs[b], ys[b]) for b in range(xs.shape[0])]
-    workers = min(len(costs), os.cpu_count() or 1)
-    if workers > 1:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            perms = list(pool.map(_exact_one, costs))
-    else:
-        perms = [_exact_one(c) for c in costs]
+    perms = _map_on_threads(_exact_one, costs)
     return torch.from_numpy(np.stack(perms)).to(x.device)
 
 
@@ -234,7 +244,7 @@ def _auction(
     benefit = -cost
     max_cost = cost.amax(dim=(1, 2))  # (B,)
     lower_bound = torch.maximum(cost.amin(dim=2).mean(dim=1), cost.amin(dim=1).mean(dim=1))
-    eps_final = torch.clamp(torch.maximum(rel_tol * lower_bound, 1e-5 * max_cost), min=1e-30)
+    eps_final = torch.clamp(torch.maximum(rel_tol * lower_bound, _EPS_FLOOR * max_cost), min=1e-30)
     phase_tail = int(phase_tail_fraction * n)
     use_sequential_tail = device.type == "cpu" and sequential_tail > 0
 
@@ -358,7 +368,7 @@ def _auction_cpu(
     dual_best = n * np.maximum(mean_row_min, mean_col_min)
     # Keeps float32 prices meaningful (nearly coincident clouds); 1e-30: all-zero costs, where
     # eps 0 would bid forever.
-    cost_floor = np.maximum(1e-5 * max_cost, 1e-30)
+    cost_floor = np.maximum(_EPS_FLOOR * max_cost, 1e-30)
     eps = np.maximum(max_cost / _START_DIVISOR, cost_floor)
     done = np.zeros(batch, dtype=bool)
     dense_phase = not auction.use_candidates
@@ -669,7 +679,7 @@ def _nb_auction(cost, rel_tol, scale_factor, start_divisor, target_factor, max_b
     # Lower bounds of the optimal total: each person pays at least its row minimum, each object
     # is paid at least its column minimum.
     dual_best = max(row_min_total, col_best.sum())
-    eps_floor = 1e-5 * max_cost  # nearly coincident clouds: the bound is not proved below it
+    eps_floor = _EPS_FLOOR * max_cost  # nearly coincident clouds: the bound is not proved below it
     eps = max(max_cost / start_divisor, eps_floor)
     bids = 0
     while True:
@@ -748,14 +758,8 @@ def _nb_auction_points(x, y, rel_tol, scale_factor, start_divisor, target_factor
 
 
 def _solve_clouds(solve, batch: int, max_bids: int) -> np.ndarray:
-    """Runs ``solve(b) -> (perm, status)`` for every cloud, on a thread pool of up to
-    ``os.cpu_count()`` threads (the kernels release the GIL); (B, N) int64."""
-    workers = min(batch, os.cpu_count() or 1)
-    if workers > 1:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            results = list(pool.map(solve, range(batch)))
-    else:
-        results = [solve(b) for b in range(batch)]
+    """Runs ``solve(b) -> (perm, status)`` for every cloud (`_map_on_threads`); (B, N) int64."""
+    results = _map_on_threads(solve, range(batch))
     if any(status != 0 for _, status in results):
         raise RuntimeError(f"auction did not converge in {max_bids} bids")
     return np.stack([perm for perm, _ in results])
