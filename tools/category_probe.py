@@ -1,10 +1,10 @@
 """Diagnostic probe: how well does the demo U-Net learn the category on a synthetic dataset, and
 does it generalise to held-out instances?
 
-Usage: python tools/category_probe.py [ROOT] [LR] [STEPS] [FIELD=VALUE ...]
-(defaults: runs/demo/data, 1e-3, 1500; FIELD=VALUE sets GlissandoConfig fields, e.g.
-``image_norm=batch``, ``unet_base_channels=16``, ``input_masked=True``; values are Python
-literals, except that bare words are strings). Trains the demo preset's U-Net encoder (stem + five
+Usage: python tools/category_probe.py [ROOT] [LR] [STEPS] [KEY=VALUE ...]
+(defaults: runs/demo/data, 1e-3, 1500; KEY=VALUE are ``glissando train --set`` overrides of
+configs/demo.yaml, e.g. ``model.image_norm=batch model.unet_base_channels=16
+model.input_masked=true``). Trains the demo preset's U-Net encoder (stem + five
 groups, global average pool) and a linear head on the category (cross-entropy), batch 32, on
 ``camera_train`` of ROOT, and every 250 steps prints the running training loss and the accuracy
 on ``camera_val`` + ``camera_test`` (instances never seen in training). Used to diagnose the
@@ -12,8 +12,6 @@ demo's "predict the mean" plateau (docs/results.md, Demo): a network that memori
 instances (training loss -> 0, held-out accuracy flat) cannot beat a category-mean baseline.
 """
 
-import ast
-import dataclasses
 import sys
 import time
 
@@ -22,13 +20,6 @@ import torch.nn as nn
 
 from glissando.model import GlissandoNet
 from glissando.train import load_config, make_data_module, model_config_from
-
-
-def _literal(text: str):
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
 
 
 def held_out_batches(cfg, mc):
@@ -54,7 +45,7 @@ def main() -> None:
     root = sys.argv[1] if len(sys.argv) > 1 else "runs/demo/data"
     lr = float(sys.argv[2]) if len(sys.argv) > 2 else 1e-3
     steps = int(sys.argv[3]) if len(sys.argv) > 3 else 1500
-    fields = dict(item.split("=", 1) for item in sys.argv[4:])
+    overrides = sys.argv[4:]
     torch.set_num_threads(1)
     cfg = load_config(
         "configs/demo.yaml",
@@ -63,10 +54,10 @@ def main() -> None:
             "data.num_workers=1",
             "data.max_val_samples=null",
             "data.hierarchy_in_workers=false",
+            *overrides,
         ],
     )
     mc = model_config_from(cfg["model"])
-    mc = dataclasses.replace(mc, **{key: _literal(value) for key, value in fields.items()})
     dm = make_data_module(cfg, mc)
     dm.setup("fit")
     held_out = [(b["image"], b["category_id"]) for b in held_out_batches(cfg, mc)]
@@ -84,7 +75,7 @@ def main() -> None:
     opt = torch.optim.Adam(list(unet.parameters()) + list(head.parameters()), lr)
     step, losses, start = 0, [], time.time()
     print(
-        f"root {root}, lr {lr}, fields {fields}, {sum(len(c) for _, c in held_out)} held-out "
+        f"root {root}, lr {lr}, overrides {overrides}, {sum(len(c) for _, c in held_out)} held-out "
         "objects"
     )
     while step < steps:

@@ -59,6 +59,9 @@ OBJECT_METRICS = {
     "scale_err_pct": False,
     "category_acc": True,  # only for models with the auxiliary category head
 }
+#: What `predict_dataset` takes from the network (the rest of a record is ground truth).
+PREDICTION_KEYS = ("pred_points", "R_pred", "t_pred", "s_pred", "category_pred_id")
+_MODEL_KEYS = frozenset(("image", *PREDICTION_KEYS, *OBJECT_METRICS))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -118,10 +121,11 @@ def predict_dataset(
                 "s_pred": output.scale.float().reshape(-1).cpu().numpy(),
             }
             if output.category_logits is not None:
-                # The auxiliary category head's guess (1-based id), scored as category_acc.
-                pred["category_pred_id"] = (
-                    (output.category_logits.argmax(dim=1) + 1).cpu().numpy().astype(int)
-                )
+                from glissando.model import predicted_category_ids
+
+                # The auxiliary category head's guess, scored as category_acc.
+                ids = predicted_category_ids(output.category_logits)
+                pred["category_pred_id"] = ids.cpu().numpy()
             B = pred["R_pred"].shape[0]
             for i in range(B):
                 record = {k: v[i] for k, v in pred.items()}
@@ -443,13 +447,8 @@ def baseline_records(
     """Ground truth of ``records`` with the baseline's predictions in place of the model's."""
     out = []
     for record in records:
-        # The baseline's row keeps only ground truth: the model's predictions (including its
-        # category head's guess) are replaced or dropped.
-        row = {
-            k: v
-            for k, v in record.items()
-            if k not in ("image", "category_pred_id", "category_acc")
-        }
+        # Ground truth only: nothing the model predicted, nor a metric computed from it.
+        row = {k: v for k, v in record.items() if k not in _MODEL_KEYS}
         row.update(baseline.predict({**record, "image_size": image_size_wh}))
         out.append(row)
     return out
@@ -548,21 +547,20 @@ def model_variant(config) -> str:
     if config is None:
         return "unknown"
     parts = []
-    if not getattr(config, "point_encoder", True):
+    if not config.point_encoder:
         parts.append("Glissando-Net* (no point-cloud encoder)")
-    if not getattr(config, "encoder_transform", True):
+    if not config.encoder_transform:
         parts.append("DisEn")
-    if not getattr(config, "decoder_transform", True):
+    if not config.decoder_transform:
         parts.append("DisDe")
-    if getattr(config, "pose_head", "decoder") != "decoder":
+    if config.pose_head != "decoder":
         parts.append(f"pose head {config.pose_head}")
-    if getattr(config, "num_categories", 0):
+    if config.num_categories:
         to_decoder = " feeding the point decoder" if config.category_to_decoder else ""
         parts.append(f"auxiliary category head{to_decoder} (not in the paper)")
-    if getattr(config, "image_norm", "group") != "group":
+    if config.image_norm != "group":
         parts.append(f"{config.image_norm} norm in the U-Net (not in the paper)")
-    masked = getattr(config, "input_masked", False)
-    parts.append("masked input crops" if masked else "unmasked crops")
+    parts.append("masked input crops" if config.input_masked else "unmasked crops")
     if len(parts) == 1:
         return f"Glissando-Net as in the paper, {parts[0]}"
     return ", ".join(parts)

@@ -594,7 +594,7 @@ class Predictor:
         out_h, out_w = self.config.image_size
         crop_boxes = [model_crop_box(b, self.crop_margin, (out_h, out_w)) for b in object_boxes]
         crops = np.stack([_crop(pixels, b, (out_w, out_h)) for b in crop_boxes])
-        if getattr(self.config, "input_masked", False):
+        if self.config.input_masked:
             # The model was trained on crops with a black background (the paper's input).
             if object_masks is not None:
                 from glissando.data.nocs import crop_and_resize_mask

@@ -837,7 +837,9 @@ def _module_class():
             scale_ratio = output.scale.float() / batch["s"].float().reshape(-1)
             metrics["val/scale_err_pct"] = 100.0 * (scale_ratio - 1).abs().mean()
             if output.category_logits is not None and "category_id" in batch:
-                predicted_id = output.category_logits.argmax(dim=1) + 1
+                from glissando.model import predicted_category_ids
+
+                predicted_id = predicted_category_ids(output.category_logits)
                 metrics["val/category_acc"] = (
                     (predicted_id == batch["category_id"].reshape(-1)).float().mean()
                 )

@@ -16,6 +16,7 @@ from glissando.model.glissando import (
     fast_inference,
     format_parameter_breakdown,
     parameter_breakdown,
+    predicted_category_ids,
 )
 from glissando.model.heads import decode_translation, encode_translation
 
@@ -29,4 +30,5 @@ __all__ = [
     "fast_inference",
     "format_parameter_breakdown",
     "parameter_breakdown",
+    "predicted_category_ids",
 ]

@@ -66,6 +66,11 @@ class GlissandoOutput(NamedTuple):
     category_logits: torch.Tensor | None = None
 
 
+def predicted_category_ids(category_logits: torch.Tensor) -> torch.Tensor:
+    """The category head's most likely class as a 1-based ``category_id``: ``(B,)`` int64."""
+    return category_logits.argmax(dim=1) + 1
+
+
 class GlissandoNet(nn.Module):
     """Glissando-Net. ``norm_layer(channels) -> nn.Module`` overrides the GroupNorm default."""
 
@@ -74,7 +79,9 @@ class GlissandoNet(nn.Module):
         if not isinstance(config, GlissandoConfig):
             raise TypeError(f"GlissandoNet expects a GlissandoConfig, got {type(config).__name__}")
         self.config = config
-        explicit_norm = norm_layer
+        # The U-Net's normalisation may differ from the rest (config.image_norm); an explicit
+        # norm_layer argument overrides both.
+        image_norm_layer = norm_layer or (nn.BatchNorm2d if config.image_norm == "batch" else None)
         norm_layer = norm_layer or group_norm_factory(
             config.gn_max_groups, config.gn_min_group_channels
         )
@@ -84,12 +91,7 @@ class GlissandoNet(nn.Module):
         self.register_buffer(
             "image_std", torch.tensor(config.image_std, dtype=torch.float32).view(1, 3, 1, 1)
         )
-        # The U-Net's normalisation may differ from the rest (config.image_norm); an explicit
-        # norm_layer argument overrides both.
-        image_norm_layer = norm_layer
-        if explicit_norm is None and config.image_norm == "batch":
-            image_norm_layer = nn.BatchNorm2d
-        self.unet = UNet(config.unet_base_channels, image_norm_layer)
+        self.unet = UNet(config.unet_base_channels, image_norm_layer or norm_layer)
         self.category_head: nn.Linear | None = None
         if config.num_categories > 0:
             self.category_head = nn.Linear(self.unet.bottleneck_channels, config.num_categories)
