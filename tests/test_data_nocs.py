@@ -398,3 +398,40 @@ def test_the_model_config_decides_the_masking_of_every_split(fixture_root, tmp_p
     assert not plain.mask_background
     with pytest.raises(UserError, match="input_masked"):
         build_dataset({"dataset": "objectron", "root": str(root)}, "train", masked_cfg, False)
+
+
+@pytest.mark.parametrize("augment", [False, True])
+def test_cached_windows_give_the_same_samples(fixture_root, tmp_path, augment):
+    root, _ = fixture_root
+    kwargs = dict(cache=tmp_path, n_points=0, augment=augment, seed=7, mask_background=True)
+    plain = NOCSDataset(root, "camera_train", **kwargs)
+    cached = NOCSDataset(root, "camera_train", cache_windows=True, **kwargs)
+    assert len(cached) == len(plain) > 3
+    for epoch in range(3):  # later epochs read the cache, with new jitter when augmenting
+        plain.set_epoch(epoch)
+        cached.set_epoch(epoch)
+        for index in range(len(plain)):
+            a, b = plain[index], cached[index]
+            for key in ("image", "mask", "K_crop", "crop_box"):
+                torch.testing.assert_close(b[key], a[key], rtol=0, atol=1e-6, msg=key)
+    assert len(cached._windows) == len(cached)
+    # The windows are the objects' neighbourhoods, not whole frames.
+    frame = Image.open(root / f"{cached.records[0]['image']}_color.png").size
+    assert all(
+        w[0].shape[0] * w[0].shape[1] < frame[0] * frame[1] for w in cached._windows.values()
+    )
+
+
+def test_cached_windows_reach_every_jittered_box(fixture_root, tmp_path):
+    """Extreme jitter: a window too small for the jittered box would crop differently."""
+    root, _ = fixture_root
+    kwargs = dict(cache=tmp_path, n_points=0, augment=True, box_jitter=0.45, color_jitter=0.0)
+    plain = NOCSDataset(root, "camera_train", **kwargs)
+    cached = NOCSDataset(root, "camera_train", cache_windows=True, **kwargs)
+    for epoch in range(6):
+        plain.set_epoch(epoch)
+        cached.set_epoch(epoch)
+        for index in range(len(plain)):
+            torch.testing.assert_close(
+                cached[index]["image"], plain[index]["image"], atol=1e-6, rtol=0
+            )

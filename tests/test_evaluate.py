@@ -296,9 +296,16 @@ def test_model_variant_names_the_switches_that_differ_from_the_paper():
             input_masked=True,
             num_categories=6,
             category_to_decoder=True,
+            category_templates=True,
             image_norm="batch",
         )
     )
-    for words in ("Glissando-Net*", "category head feeding the point decoder", "batch norm"):
+    assert "templates" not in model_variant(paper.replace(num_categories=6))
+    for words in (
+        "Glissando-Net*",
+        "category head feeding the point decoder",
+        "per-category point templates",
+        "batch norm",
+    ):
         assert words in text
     assert "masked input crops" in text and "unmasked" not in text

@@ -699,3 +699,44 @@ def test_category_probabilities_reach_the_decoder_only_when_asked(tiny, to_decod
     assert torch.equal(before, after) != to_decoder
     with pytest.raises(UserError, match="category_to_decoder"):
         tiny.replace(category_to_decoder=True)
+
+
+def test_category_templates_add_the_probability_mix_of_learned_clouds(tiny):
+    """``category_templates``: output = decoder points + sum_c p_c T_c, T zero at first; the
+    templates and the category head get gradient from the shape alone."""
+    assert GlissandoNet(tiny.replace(num_categories=3)).category_templates is None
+    config = tiny.replace(num_categories=3, category_templates=True)
+    torch.manual_seed(0)
+    model = GlissandoNet(config).eval()
+    reference = GlissandoNet(tiny.replace(num_categories=3)).eval()
+    reference.load_state_dict(
+        {k: v for k, v in model.state_dict().items() if k != "category_templates"}
+    )
+    assert model.category_templates.shape == (3, config.num_points, 3)
+    assert torch.count_nonzero(model.category_templates) == 0
+    for b in (1, 4):
+        batch = make_batch(config, b=b)
+        image, K = batch["image"], batch["K_crop"]
+        with torch.no_grad():
+            torch.testing.assert_close(model(image, K).points, reference(image, K).points)
+            templates = torch.randn_like(model.category_templates)
+            model.category_templates.copy_(templates)
+            out = model(image, K)
+            probs = torch.softmax(out.category_logits, dim=1)
+            expected = reference(image, K).points.clone()
+            for i in range(b):  # the slow way: a per-sample, per-category sum
+                for c in range(3):
+                    expected[i] += probs[i, c] * templates[c]
+            torch.testing.assert_close(out.points, expected)
+            model.category_templates.zero_()
+    model.train()
+    out = model(**make_batch(config, b=2))
+    out.points.square().sum().backward()
+    assert model.category_templates.grad.abs().sum() > 0
+    model.zero_grad()
+    with torch.no_grad():
+        model.category_templates.normal_()
+    model(**make_batch(config, b=2)).points.square().sum().backward()
+    assert model.category_head.weight.grad.abs().sum() > 0
+    with pytest.raises(UserError, match="category_templates"):
+        tiny.replace(category_templates=True)

@@ -558,6 +558,8 @@ def model_variant(config) -> str:
     if config.num_categories:
         to_decoder = " feeding the point decoder" if config.category_to_decoder else ""
         parts.append(f"auxiliary category head{to_decoder} (not in the paper)")
+    if config.category_templates:
+        parts.append("learned per-category point templates (not in the paper)")
     if config.image_norm != "group":
         parts.append(f"{config.image_norm} norm in the U-Net (not in the paper)")
     parts.append("masked input crops" if config.input_masked else "unmasked crops")

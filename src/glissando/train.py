@@ -58,6 +58,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "hierarchy_in_workers": True,  # FPS / ball query in DataLoader workers (DESIGN 4)
         "occlusion": None,  # occlusion option of the loader, for studies
         "augment": False,
+        # Keep each object's decoded pixels in the workers (NOCS; decoded once, not per epoch):
+        # for small sets trained for many epochs (memory: docs/training.md).
+        "cache_windows": False,
         "shuffle": True,  # shuffle the training set every epoch
     },
     "loss": {
@@ -388,6 +391,7 @@ def _dataset_kwargs(factory, data_cfg: Mapping, split: str, model_config, traini
         "categories": data_cfg.get("categories"),
         "occlusion": data_cfg.get("occlusion"),
         "augment": bool(data_cfg.get("augment")) and training,
+        "cache_windows": bool(data_cfg.get("cache_windows")) or None,
         # The model's input convention, so training, evaluation and prediction agree.
         "mask_background": bool(getattr(model_config, "input_masked", False)) or None,
     }

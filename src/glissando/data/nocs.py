@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from glissando.data.crops import pil_window
+from glissando.data.crops import crop_window, pil_window, window_bounds
 from glissando.data.io import (
     MASK_BACKGROUND,
     open_image,
@@ -647,6 +647,13 @@ class NOCSDataset(_TorchDataset):
         cache: cache folder override (default ``$GLISSANDO_CACHE`` or ``~/.cache/glissando``).
         num_workers: processes for building the index (default: all cores).
         seed: augmentation seed (combined with the sample index and the epoch counter).
+        cache_windows: keep, per object, the decoded colour and instance-mask pixels that any
+            (jittered) crop of it can touch, so that PNGs are decoded once per object and
+            process instead of once per sample (decoding is most of a sample's cost: ~3.5 ms of
+            640x480 PNGs per object). Samples are identical with and without it (tested). Memory
+            grows to ~4 bytes per window pixel, about (1 + 3 * box_jitter)^2 crop boxes per
+            object and DataLoader worker (the demo's 5,500 objects: ~0.5 GB); for small sets
+            trained for many epochs, off by default.
     """
 
     def __init__(
@@ -671,6 +678,7 @@ class NOCSDataset(_TorchDataset):
         num_workers: int | None = None,
         progress: bool = True,
         seed: int = 0,
+        cache_windows: bool = False,
     ):
         from glissando.errors import UserError
 
@@ -712,6 +720,9 @@ class NOCSDataset(_TorchDataset):
         # The hierarchy depends only on the cloud, which is fixed per model: computed once per
         # model and worker, then reused (the dominant cost of a sample otherwise).
         self._hierarchies: dict[str, dict[str, list]] = {}
+        self.cache_windows = bool(cache_windows)
+        # index -> (colour window as decoded, instance mask window (bool), window origin (x, y)).
+        self._windows: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         index = build_index(
             root,
             split,
@@ -767,13 +778,9 @@ class NOCSDataset(_TorchDataset):
             )
         return self._points[key]
 
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        import torch
-
-        from glissando import geometry
-
-        record = self.records[index]
-        base = self.root / record["image"]
+    @staticmethod
+    def _decode(base: Path):
+        """The decoded colour and mask PNGs of a frame (PIL images), checked to agree."""
         color = open_image(f"{base}_color.png")
         if color.mode not in ("RGB", "RGBA", "L"):
             color = color.convert("RGB")
@@ -782,21 +789,62 @@ class NOCSDataset(_TorchDataset):
             raise SampleError(
                 f"{base}_color.png: size {color.size} differs from the mask's {mask.size}"
             )
+        return color, mask
+
+    @staticmethod
+    def _instance_pixels(mask_window: np.ndarray, record: dict[str, Any]) -> np.ndarray:
+        if mask_window.ndim == 3:  # CAMERA: RGBA, the instance id is in R
+            mask_window = mask_window[:, :, 0]
+        return mask_window == record["instance_id"]
+
+    def _cached_window(self, index: int, record: dict[str, Any], crop_box: np.ndarray):
+        """(colour window, instance-mask window, ``crop_box`` in window coordinates) from the
+        per-object cache, decoding the frame on first use. The cached window covers every box
+        that `jitter_box` can make of the unjittered crop box (centre shift <= jitter x side,
+        half side <= (1 + jitter) x side / 2), plus the 2-3 pixels `crop_window` adds; where it is
+        clipped by the frame, the sampler's zero padding is the same as outside the frame."""
+        from glissando import geometry
+
+        if index not in self._windows:
+            color, mask = self._decode(self.root / record["image"])
+            reach = geometry.square_box(np.asarray(record["box"], np.float64), self.margin)
+            grow = (1.5 * self.box_jitter if self.augment else 0.0) * (reach[2] - reach[0]) + 1.0
+            reach = reach + np.array([-grow, -grow, grow, grow])
+            (c0, r0, c1, r1), _ = window_bounds(color.width, color.height, reach)
+            region = (c0, r0, max(c1, c0 + 1), max(r1, r0 + 1))
+            color_window = np.asarray(color.crop(region))
+            visible_window = self._instance_pixels(np.asarray(mask.crop(region)), record)
+            self._windows[index] = (color_window, visible_window, np.array([c0, r0, c0, r0], float))
+        color_window, visible_window, origin = self._windows[index]
+        window, shifted = crop_window(color_window, crop_box - origin)
+        visible, _ = crop_window(visible_window, crop_box - origin)
+        return window, visible, shifted
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        import torch
+
+        from glissando import geometry
+
+        record = self.records[index]
+        base = self.root / record["image"]
         rng = np.random.default_rng((self.seed, self.epoch, index)) if self.augment else None
         box = np.asarray(record["box"], dtype=np.float64)
         crop_box = geometry.square_box(box, self.margin)
         if rng is not None and self.box_jitter > 0:
             crop_box = jitter_box(crop_box, rng, self.box_jitter)
         size = (self.image_size, self.image_size)
-        # Only the window around the crop box is converted from the decoded PNGs (fast path);
-        # the result equals geometry.crop_and_resize on the full frame (tested).
-        window, shifted = pil_window(color, crop_box)
+        if self.cache_windows:
+            window, visible_window, shifted = self._cached_window(index, record, crop_box)
+        else:
+            color, mask = self._decode(base)
+            # Only the window around the crop box is converted from the decoded PNGs (fast
+            # path); the result equals geometry.crop_and_resize on the full frame (tested).
+            window, shifted = pil_window(color, crop_box)
+            mask_window, _ = pil_window(mask, crop_box)
+            visible_window = self._instance_pixels(mask_window, record)
         image = _color_window_to_crop(window, shifted, size, f"{base}_color.png")
-        mask_window, shifted = pil_window(mask, crop_box)
-        if mask_window.ndim == 3:  # CAMERA: RGBA, the instance id is in R
-            mask_window = mask_window[:, :, 0]
         visible = geometry.crop_and_resize(
-            (mask_window == record["instance_id"]).astype(np.float32), shifted, size, order=0
+            visible_window.astype(np.float32), shifted, size, order=0
         )
         if rng is not None and self.color_jitter > 0:
             image = jitter_colors(image, rng, self.color_jitter)

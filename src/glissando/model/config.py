@@ -78,6 +78,11 @@ class GlissandoConfig:
     # With the category head: the head's class probabilities join z at the point decoder's
     # input (its first FC layer otherwise sees only z, which is 0 at inference).
     category_to_decoder: bool = False
+    # With the category head: one learned point template (N x 3, canonical units, zero at
+    # initialisation) per category, mixed by the head's class probabilities and added to the
+    # decoder's output points, so the decoder only has to predict the instance's deviation from
+    # its category's shape (a shape prior in the manner of SPD, not in the paper).
+    category_templates: bool = False
 
     # --- point-cloud VAE encoder (PointNet++, training only) -----------------------------------
     latent_dim: int = 256
@@ -166,10 +171,11 @@ class GlissandoConfig:
                 "GlissandoConfig.num_categories must be an int >= 0 (0 = no category head), "
                 f"got {self.num_categories!r}"
             )
-        if self.category_to_decoder and self.num_categories == 0:
-            raise UserError(
-                "GlissandoConfig.category_to_decoder needs the category head: set num_categories"
-            )
+        for name in ("category_to_decoder", "category_templates"):
+            if getattr(self, name) and self.num_categories == 0:
+                raise UserError(
+                    f"GlissandoConfig.{name} needs the category head: set num_categories"
+                )
         if len(self.image_mean) != 3 or len(self.image_std) != 3:
             raise UserError("GlissandoConfig.image_mean and image_std must have 3 values (RGB)")
         if any(s <= 0 for s in self.image_std):

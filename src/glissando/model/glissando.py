@@ -95,6 +95,12 @@ class GlissandoNet(nn.Module):
         self.category_head: nn.Linear | None = None
         if config.num_categories > 0:
             self.category_head = nn.Linear(self.unet.bottleneck_channels, config.num_categories)
+        self.category_templates: nn.Parameter | None = None
+        if config.category_templates:
+            # (C, N, 3) canonical points; zero at first, so the initial output is the decoder's.
+            self.category_templates = nn.Parameter(
+                torch.zeros(config.num_categories, config.num_points, 3)
+            )
         feature_channels = config.feature_channels()
 
         # Decoder-side transform: one module per Feature 1..4.
@@ -166,6 +172,8 @@ class GlissandoNet(nn.Module):
             # Near-uniform initial class probabilities (cross-entropy starts at log C).
             nn.init.normal_(self.category_head.weight, 0.0, 0.01)
             nn.init.zeros_(self.category_head.bias)
+        if self.category_templates is not None:
+            nn.init.zeros_(self.category_templates)
 
     # ------------------------------------------------------------------------------------------
     def _check_inputs(self, image: torch.Tensor, K_crop: torch.Tensor) -> None:
@@ -338,6 +346,11 @@ class GlissandoNet(nn.Module):
             for layer, j in DECODER_LAYER_TO_FEATURE.items():
                 extras[layer - 1] = self.decoder_transforms[j](unet.features[j])
         points_pred, hidden = self.point_decoder(z, extras)
+        if self.category_templates is not None:
+            # The class-probability mix of the templates: (B, C) @ (C, N * 3).
+            probs = torch.softmax(category_logits, dim=1)
+            mix = probs @ self.category_templates.flatten(1)
+            points_pred = points_pred + mix.view_as(points_pred)
 
         if self.image_pose_pool is not None:
             pose_features = torch.flatten(self.image_pose_pool(unet.bottleneck), 1)
