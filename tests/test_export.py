@@ -184,3 +184,36 @@ def test_cli_export_onnx_and_safetensors(model, tmp_path, capsys):
         == 2
     )
     assert ".onnx" in capsys.readouterr().err
+
+
+def test_models_that_take_the_category_export_a_category_input(tmp_path):
+    from _tiny_model import perturbed_tiny_model
+
+    from glissando.export import onnx_inputs
+
+    model = perturbed_tiny_model(num_categories=6, category_templates=True, category_input=True)
+    with torch.no_grad():
+        model.category_templates.normal_(0.0, 0.1)
+    session = onnx_session(export_onnx(model, meta=weights_config(model.config, CATEGORIES)))
+    names = [i.name for i in session.get_inputs()]
+    assert names == list(onnx_inputs(model.config)) == [*ONNX_INPUTS, "category_id"]
+    image, K = _random_inputs(model.config, 3, 4)
+    for ids in ([1, 6, 3], [2, 2, 5]):
+        category_id = torch.tensor(ids)
+        with torch.inference_mode():
+            out = model(image, K, category_id=category_id)
+        got = session.run(
+            None, {"image": image.numpy(), "K_crop": K.numpy(), "category_id": category_id.numpy()}
+        )
+        np.testing.assert_allclose(got[0], out.points.numpy(), rtol=1e-4, atol=1e-4)
+    # The onnxruntime predictor feeds the categories.
+    path = tmp_path / "model.onnx"
+    export_onnx(model, path, meta=weights_config(model.config, CATEGORIES))
+    onnx_predictor = Predictor.from_pretrained(path)
+    torch_predictor = Predictor(model, weights_config(model.config, CATEGORIES))
+    frame = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    K_full = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+    box = [[30.5, 20.5, 90.5, 100.5]]
+    a = onnx_predictor.predict(frame, K_full, boxes=box, categories=["laptop"])[0]
+    b = torch_predictor.predict(frame, K_full, boxes=box, categories=["laptop"])[0]
+    np.testing.assert_allclose(a.points_canonical, b.points_canonical, rtol=1e-4, atol=1e-4)

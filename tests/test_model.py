@@ -740,3 +740,56 @@ def test_category_templates_add_the_probability_mix_of_learned_clouds(tiny):
     assert model.category_head.weight.grad.abs().sum() > 0
     with pytest.raises(UserError, match="category_templates"):
         tiny.replace(category_templates=True)
+
+
+def test_category_input_replaces_the_head_probabilities_by_the_given_one_hot(tiny):
+    """``category_input``: the templates and the decoder see the one-hot of ``category_id``
+    (1-based), not the head's probabilities; the head still gives logits."""
+    config = tiny.replace(
+        num_categories=3, category_templates=True, category_to_decoder=True, category_input=True
+    )
+    torch.manual_seed(0)
+    model = GlissandoNet(config).eval()
+    with torch.no_grad():
+        model.category_templates.normal_()
+    batch = make_batch(config, b=4)
+    image, K = batch["image"], batch["K_crop"]
+    ids = torch.tensor([1, 3, 2, 3])
+    with torch.no_grad():
+        out = model(image, K, category_id=ids)
+        assert out.category_logits.shape == (4, 3)
+        # The head no longer decides the shape: a strong bias changes the logits only.
+        model.category_head.bias.copy_(torch.tensor([9.0, -9.0, 0.0]))
+        again = model(image, K, category_id=ids)
+        torch.testing.assert_close(again.points, out.points)
+        assert not torch.allclose(again.category_logits, out.category_logits)
+        # The slow way: the same network with probabilities forced to the one-hot.
+        free = GlissandoNet(config.replace(category_input=False)).eval()
+        free.load_state_dict(model.state_dict())
+        free.category_head.weight.zero_()
+        for i, k in enumerate(ids.tolist()):
+            free.category_head.bias.copy_(torch.full((3,), -60.0))
+            free.category_head.bias[k - 1] = 60.0
+            expected = free(image[i : i + 1], K[i : i + 1]).points[0]
+            torch.testing.assert_close(out.points[i], expected, rtol=1e-5, atol=1e-5)
+        other = model(image, K, category_id=torch.tensor([2, 3, 2, 1])).points
+        assert torch.equal(other[2], out.points[2]) and not torch.allclose(other[0], out.points[0])
+    for bad, message in (
+        (None, "pass category_id"),
+        (torch.tensor([1, 2]), "shape"),
+        (torch.tensor([1.0, 2.0, 3.0, 1.0]), "integer"),
+        (torch.tensor([0, 1, 2, 3]), r"1\.\.3"),
+        (torch.tensor([1, 2, 3, 4]), r"1\.\.3"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            model(image, K, category_id=bad)
+    # Models without the switch ignore a given category.
+    plain = GlissandoNet(config.replace(category_input=False)).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(plain(image, K, category_id=ids).points, plain(image, K).points)
+    with pytest.raises(UserError, match="category_input"):
+        tiny.replace(category_input=True)
+    fast = fast_inference(model)
+    torch.testing.assert_close(
+        fast(image, K, ids).points, model(image, K, category_id=ids).points, rtol=1e-5, atol=1e-5
+    )

@@ -332,3 +332,40 @@ def test_models_trained_on_masked_crops_get_masked_crops(model, image):
     assert not np.allclose(a.points_canonical, b.points_canonical)
     with pytest.warns(UserWarning, match="masked crops"):
         masked.predict(image, K_FULL, boxes=[[49.5, 29.5, 69.5, 79.5]])
+
+
+def test_models_that_take_the_category_need_one_per_object(image):
+    """``config.category_input``: categories (names or 1-based ids) reach the network; missing or
+    unknown ones are refused, naming the argument."""
+    from glissando.weights import weights_config
+
+    model = perturbed_tiny_model(num_categories=6, category_templates=True, category_input=True)
+    with torch.no_grad():
+        model.category_templates.normal_(0.0, 0.1)
+    predictor = Predictor(model, weights_config(model.config, CATEGORIES))
+    boxes = [[40.5, 20.5, 90.5, 80.5], [100.5, 50.5, 160.5, 120.5]]
+    by_name = predictor.predict(image, K_FULL, boxes=boxes, categories=["mug", "bottle"])
+    by_id = predictor.predict(image, K_FULL, boxes=boxes, categories=[6, 1])
+    for a, b in zip(by_name, by_id):
+        np.testing.assert_array_equal(a.points_canonical, b.points_canonical)
+    assert [p.category for p in by_name] == ["mug", "bottle"]
+    assert [p.category_id for p in by_name] == [6, 1]
+    with torch.inference_mode():
+        expected = model(
+            torch.from_numpy(by_name[0].crop.transpose(2, 0, 1).copy())[None].float(),
+            torch.from_numpy(by_name[0].K_crop)[None].float(),
+            category_id=torch.tensor([6]),
+        )
+    np.testing.assert_allclose(by_name[0].points_canonical, expected.points[0].numpy(), atol=1e-6)
+    (other,) = predictor.predict(image, K_FULL, boxes=boxes[:1], categories=["can"])
+    assert not np.allclose(other.points_canonical, by_name[0].points_canonical)
+    with pytest.raises(UserError, match=r"categories\[0\].*category_input"):
+        predictor.predict(image, K_FULL, boxes=boxes)
+    with pytest.raises(UserError, match=r"categories\[1\]"):
+        predictor.predict(image, K_FULL, boxes=boxes, categories=["mug", "teapot"])
+    with pytest.raises(UserError, match="category_id"):
+        predictor.predict(image, K_FULL, boxes=boxes, categories=["mug", 7])
+    crops = np.zeros((2, 3, *model.config.image_size), np.float32)
+    K_crops = np.stack([by_name[0].K_crop] * 2)
+    with pytest.raises(UserError, match="category_id"):
+        predictor.run_crops(crops, K_crops)

@@ -191,3 +191,37 @@ def test_missing_model_exits_2(tmp_path, capsys):
             "--out", str(tmp_path)]  # fmt: skip
     assert cli.main(args) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_models_that_take_the_category_get_it_from_the_command_line(tmp_path, capsys):
+    torch.manual_seed(0)
+    config = GlissandoConfig.tiny().replace(
+        num_categories=6, category_templates=True, category_input=True
+    )
+    model = GlissandoNet(config).eval()
+    with torch.no_grad():
+        model.category_templates.normal_(0.0, 0.2)
+    save_pretrained(model, tmp_path / "weights", CATEGORIES)
+    Image.fromarray(_image()).save(tmp_path / "scene.png")
+    base = ["predict", str(tmp_path / "weights"), "--image", str(tmp_path / "scene.png"),
+            "--intrinsics", *INTRINSICS, "--box", "10", "10", "60", "70",
+            "--box", "80", "20", "150", "100"]  # fmt: skip
+    clouds = {}
+    for name, categories in (("names", ["mug", "can"]), ("ids", ["6", "4"]), ("all", ["mug"])):
+        out = tmp_path / name
+        flags = [f for c in categories for f in ("--category", c)]
+        assert cli.main([*base, *flags, "--out", str(out)]) == 0
+        clouds[name] = [
+            _read_ply_xyz(out / "scene" / f"object_{k:02d}" / "canonical.ply") for k in range(2)
+        ]
+        pose = json.loads((out / "scene" / "object_00" / "pose.json").read_text())
+        assert pose["category"] == "mug"
+    np.testing.assert_allclose(clouds["names"][1], clouds["ids"][1])
+    np.testing.assert_allclose(clouds["all"][0], clouds["names"][0])
+    assert not np.allclose(clouds["all"][1], clouds["names"][1])  # mug vs can template
+    capsys.readouterr()
+    assert cli.main([*base, "--out", str(tmp_path / "none")]) == 2
+    assert "category_input" in capsys.readouterr().err
+    flags = ["--category", "mug", "--category", "can", "--category", "bowl"]
+    assert cli.main([*base, *flags, "--out", str(tmp_path / "three")]) == 2
+    assert "--category: 3 values for 2 objects" in capsys.readouterr().err

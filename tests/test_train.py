@@ -314,3 +314,39 @@ def test_training_loader_changes_the_augmentation_epoch_in_persistent_workers():
     assert seen[0] != seen[1] or seen[1] != seen[2]  # shuffled per epoch, as before
     # Untagged (validation) loaders keep plain indices.
     assert list(EpochSampler(4, shuffle=False, seed=0)) == [0, 1, 2, 3]
+
+
+def test_training_and_validation_pass_the_category_to_models_that_take_it():
+    """``model.category_input``: `training_forward` and `category_input_of` hand the batch's
+    ``category_id`` to the network (which refuses to run without it), and nothing otherwise."""
+    from glissando.model import GlissandoConfig, GlissandoNet
+    from glissando.train import category_input_of, training_forward
+
+    config = GlissandoConfig.tiny().replace(
+        num_categories=3, category_templates=True, category_input=True
+    )
+    torch.manual_seed(0)
+    model = GlissandoNet(config).eval()  # eval: z = mu, no sampling noise between the calls
+    b, (h, w) = 2, config.image_size
+    K = torch.tensor([[40.0, 0, w / 2], [0, 40.0, h / 2], [0, 0, 1]]).expand(b, 3, 3)
+    batch = {
+        "image": torch.rand(b, 3, h, w),
+        "K_crop": K.contiguous(),
+        "points": torch.rand(b, config.num_points, 3) - 0.5,
+        "R": torch.eye(3).expand(b, 3, 3).contiguous(),
+        "t": torch.tensor([[0.0, 0.0, 0.6]] * b),
+        "s": torch.tensor([0.2] * b),
+        "category_id": torch.tensor([3, 1]),
+    }
+    assert torch.equal(category_input_of(model, batch), batch["category_id"])
+    out = training_forward(model, batch)
+    with torch.no_grad():
+        model.category_templates.normal_()
+    moved = training_forward(model, batch).points - out.points
+    # The given categories' templates were added: 3 for the first object, 1 for the second.
+    torch.testing.assert_close(moved[0], model.category_templates[2], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(moved[1], model.category_templates[0], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="category_id"):
+        training_forward(model, {k: v for k, v in batch.items() if k != "category_id"})
+    plain = GlissandoNet(config.replace(category_input=False))
+    assert category_input_of(plain, batch) is None

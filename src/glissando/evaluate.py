@@ -102,6 +102,8 @@ def predict_dataset(
     """
     import torch
 
+    from glissando.train import category_input_of
+
     model = model.to(device).eval()
     records: list[dict[str, Any]] = []
     skipped = 0
@@ -113,7 +115,12 @@ def predict_dataset(
                 skipped += batch_size
                 continue
             skipped += len(batch.get("skipped") or [])
-            output = model(batch["image"].to(device), batch["K_crop"].to(device))
+            category_id = category_input_of(model, batch)
+            output = model(
+                batch["image"].to(device),
+                batch["K_crop"].to(device),
+                category_id=None if category_id is None else category_id.to(device),
+            )
             pred = {
                 "pred_points": output.points.float().cpu().numpy(),
                 "R_pred": output.rotation.float().cpu().numpy(),
@@ -560,6 +567,8 @@ def model_variant(config) -> str:
         parts.append(f"auxiliary category head{to_decoder} (not in the paper)")
     if config.category_templates:
         parts.append("learned per-category point templates (not in the paper)")
+    if config.category_input:
+        parts.append("the object's category given as input, as to the category-mean baseline")
     if config.image_norm != "group":
         parts.append(f"{config.image_norm} norm in the U-Net (not in the paper)")
     parts.append("masked input crops" if config.input_masked else "unmasked crops")

@@ -8,6 +8,8 @@ name                    shape / dtype         meaning
 ======================  ====================  ===============================================
 input ``image``         (B, 3, H, W) float32  RGB crop in [0, 1]; normalisation is inside
 input ``K_crop``        (B, 3, 3) float32     the crop's intrinsics (pixel centres at integers)
+input ``category_id``   (B,) int64            1-based category; only for a model that takes the
+                                              category as input (``config.category_input``)
 output ``points``       (B, N, 3) float32     canonical cloud (NOCS frame)
 output ``quaternion``   (B, 4) float32        rotation canonical -> camera, unit, **xyzw**
 output ``translation``  (B, 3) float32        object centre in the camera frame, metres
@@ -37,11 +39,26 @@ import torch
 from glissando.errors import UserError
 
 ONNX_INPUTS = ("image", "K_crop")
+CATEGORY_INPUT = "category_id"
 ONNX_OUTPUTS = ("points", "quaternion", "translation", "scale")
 ONNX_METADATA_KEY = "glissando_config"
 DEFAULT_OPSET = 17
 
-__all__ = ["export_onnx", "InferenceGraph", "read_onnx_config", "ONNX_INPUTS", "ONNX_OUTPUTS"]
+__all__ = [
+    "export_onnx",
+    "InferenceGraph",
+    "read_onnx_config",
+    "onnx_inputs",
+    "ONNX_INPUTS",
+    "ONNX_OUTPUTS",
+]
+
+
+def onnx_inputs(config) -> tuple[str, ...]:
+    """The graph's input names for a model config: `ONNX_INPUTS`, plus ``category_id`` for a
+    model that takes the category (``config.category_input``)."""
+    extra = (CATEGORY_INPUT,) if getattr(config, "category_input", False) else ()
+    return ONNX_INPUTS + extra
 
 
 class InferenceGraph(torch.nn.Module):
@@ -55,8 +72,10 @@ class InferenceGraph(torch.nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, image: torch.Tensor, K_crop: torch.Tensor):
-        out = self.model(image, K_crop)
+    def forward(
+        self, image: torch.Tensor, K_crop: torch.Tensor, category_id: torch.Tensor | None = None
+    ):
+        out = self.model(image, K_crop, category_id=category_id)
         return out.points, out.quaternion, out.translation, out.scale
 
 
@@ -68,6 +87,9 @@ def _example_inputs(config, batch: int):
     K_crop = torch.tensor(
         [[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]]
     ).expand(batch, 3, 3)
+    if getattr(config, "category_input", False):
+        category_id = torch.arange(batch, dtype=torch.int64) % config.num_categories + 1
+        return image, K_crop.contiguous(), category_id
     return image, K_crop.contiguous()
 
 
@@ -108,6 +130,7 @@ def export_onnx(
     graph = InferenceGraph(model).eval()
     # Batch 2 at trace time, so that nothing specialises on a batch of 1.
     example = _example_inputs(config, batch=2)
+    inputs = onnx_inputs(config)
     buffer = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript exporter warns that it is deprecated; the choice is documented above.
@@ -129,20 +152,20 @@ def export_onnx(
                 graph,
                 example,
                 dynamo=True,
-                input_names=list(ONNX_INPUTS),
+                input_names=list(inputs),
                 output_names=list(ONNX_OUTPUTS),
-                dynamic_shapes=({0: batch}, {0: batch}),
+                dynamic_shapes=tuple({0: batch} for _ in inputs),
                 opset_version=opset,
             )
             program.save(buffer)
         else:
-            dynamic = {name: {0: "batch"} for name in ONNX_INPUTS + ONNX_OUTPUTS}
+            dynamic = {name: {0: "batch"} for name in inputs + ONNX_OUTPUTS}
             torch.onnx.export(
                 graph,
                 example,
                 buffer,
                 dynamo=False,
-                input_names=list(ONNX_INPUTS),
+                input_names=list(inputs),
                 output_names=list(ONNX_OUTPUTS),
                 dynamic_axes=dynamic,
                 opset_version=opset,
@@ -184,9 +207,10 @@ def read_onnx_config(session, source: str = "<onnx>") -> tuple[Any, dict]:
         raise UserError(f"{source}: invalid '{ONNX_METADATA_KEY}' metadata ({err})") from err
     inputs = [i.name for i in session.get_inputs()]
     outputs = [o.name for o in session.get_outputs()]
-    if inputs != list(ONNX_INPUTS) or outputs != list(ONNX_OUTPUTS):
+    expected = list(onnx_inputs(config))
+    if inputs != expected or outputs != list(ONNX_OUTPUTS):
         raise UserError(
-            f"{source}: expected inputs {list(ONNX_INPUTS)} and outputs {list(ONNX_OUTPUTS)}, "
+            f"{source}: expected inputs {expected} and outputs {list(ONNX_OUTPUTS)}, "
             f"got {inputs} and {outputs}"
         )
     return config, meta

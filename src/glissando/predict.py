@@ -374,11 +374,16 @@ class _TorchRunner:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
 
-    def __call__(self, images: np.ndarray, K_crop: np.ndarray) -> dict[str, np.ndarray]:
+    def __call__(
+        self, images: np.ndarray, K_crop: np.ndarray, category_id: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
         torch = self.torch
+        ids = None if category_id is None else torch.from_numpy(category_id).to(self.device)
         with torch.inference_mode():
             out = self.model(
-                torch.from_numpy(images).to(self.device), torch.from_numpy(K_crop).to(self.device)
+                torch.from_numpy(images).to(self.device),
+                torch.from_numpy(K_crop).to(self.device),
+                category_id=ids,
             )
         return {
             "points": out.points.float().cpu().numpy(),
@@ -393,14 +398,17 @@ class _OnnxRunner:
     def __init__(self, session):
         self.session = session
 
-    def __call__(self, images: np.ndarray, K_crop: np.ndarray) -> dict[str, np.ndarray]:
+    def __call__(
+        self, images: np.ndarray, K_crop: np.ndarray, category_id: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
         import torch
 
         from glissando.geometry import quaternion_to_matrix
 
-        points, quaternion, translation, scale = self.session.run(
-            None, {"image": images, "K_crop": K_crop}
-        )
+        feeds = {"image": images, "K_crop": K_crop}
+        if category_id is not None:
+            feeds["category_id"] = category_id
+        points, quaternion, translation, scale = self.session.run(None, feeds)
         rotation = quaternion_to_matrix(torch.from_numpy(quaternion)).numpy()
         return {
             "points": points,
@@ -499,12 +507,16 @@ class Predictor:
         return cls(model, meta, **kwargs)
 
     # --------------------------------------------------------------------------------------------
-    def run_crops(self, crops: np.ndarray, K_crop: np.ndarray) -> dict[str, np.ndarray]:
+    def run_crops(
+        self, crops: np.ndarray, K_crop: np.ndarray, category_id: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
         """Run the network on prepared crops, in batches of ``batch_size``.
 
         Args:
             crops: (B, 3, H, W) float32 in [0, 1], ``(H, W) = config.image_size``.
             K_crop: (B, 3, 3) crop intrinsics.
+            category_id: (B,) 1-based category ids; required by (and only used by) a model that
+                takes the category as input (``config.category_input``).
 
         Returns:
             dict of numpy float32 arrays ``points (B, N, 3)``, ``quaternion (B, 4)`` xyzw,
@@ -517,8 +529,25 @@ class Predictor:
             raise UserError(f"crops: expected (B, 3, {height}, {width}), got {crops.shape}")
         if K_crop.shape != (len(crops), 3, 3):
             raise UserError(f"K_crop: expected ({len(crops)}, 3, 3), got {K_crop.shape}")
+        ids = None
+        if getattr(self.config, "category_input", False):
+            if category_id is None:
+                raise UserError(
+                    "category_id: this model takes each object's category as input "
+                    "(config category_input); pass one 1-based id per crop"
+                )
+            ids = np.asarray(category_id).astype(np.int64).reshape(-1)
+            count = self.config.num_categories
+            if ids.shape != (len(crops),) or ((ids < 1) | (ids > count)).any():
+                raise UserError(
+                    f"category_id: expected {len(crops)} ids in 1..{count}, got {ids.tolist()}"
+                )
         parts = [
-            self._run(crops[i : i + self.batch_size], K_crop[i : i + self.batch_size])
+            self._run(
+                crops[i : i + self.batch_size],
+                K_crop[i : i + self.batch_size],
+                None if ids is None else ids[i : i + self.batch_size],
+            )
             for i in range(0, len(crops), self.batch_size)
         ]
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
@@ -563,7 +592,8 @@ class Predictor:
                 pixel of overhang is clipped). Give masks or boxes, not both; with neither, the
                 whole image is one object (for images that already are object crops).
             categories: per object, a category name, a 1-based id into the model's category list,
-                or None; echoed in the results (Glissando-Net itself takes no category).
+                or None; echoed in the results. The paper's Glissando-Net takes no category; a
+                model with ``config.category_input`` needs one known category per object.
             scores: per object detection scores, echoed.
 
         Returns:
@@ -608,13 +638,24 @@ class Predictor:
                     stacklevel=2,
                 )
         K_crops = np.stack([geometry.crop_intrinsics(K, b, (out_w, out_h)) for b in crop_boxes])
-        outputs = self.run_crops(crops.transpose(0, 3, 1, 2), K_crops)
+        named = [self._category(categories[i] if categories else None, i) for i in range(count)]
+        category_ids = None
+        if getattr(self.config, "category_input", False):
+            for i, (name, category_id) in enumerate(named):
+                if category_id is None:
+                    raise UserError(
+                        f"categories[{i}]: this model takes each object's category as input "
+                        f"(config category_input); give one of {self.categories} or its "
+                        f"1-based id, got {name!r}"
+                    )
+            category_ids = np.array([category_id for _, category_id in named], np.int64)
+        outputs = self.run_crops(crops.transpose(0, 3, 1, 2), K_crops, category_ids)
 
         results = []
         for i in range(count):
             R, t, s = outputs["rotation"][i], outputs["translation"][i], float(outputs["scale"][i])
             points = outputs["points"][i]
-            name, category_id = self._category(categories[i] if categories else None, i)
+            name, category_id = named[i]
             results.append(
                 ObjectPrediction(
                     index=i,

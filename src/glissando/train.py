@@ -680,9 +680,17 @@ def rotation_errors_deg(R_pred, R_gt, symmetric):
     return torch.where(symmetric.to(R_pred.device), axis, geodesic)
 
 
+def category_input_of(model, batch: Mapping):
+    """The batch's ``category_id`` when the model takes the category as input
+    (`GlissandoConfig.category_input`), else None."""
+    config = getattr(model, "config", None)
+    return batch.get("category_id") if getattr(config, "category_input", False) else None
+
+
 def training_forward(model, batch: Mapping):
     """The network's training-mode call on a collated batch: the image and ``K_crop`` plus the
-    ground-truth cloud, pose and (optional) precomputed point hierarchy."""
+    ground-truth cloud, pose, (optional) precomputed point hierarchy and (for models that take
+    it) the category."""
     return model(
         batch["image"],
         batch["K_crop"],
@@ -691,6 +699,7 @@ def training_forward(model, batch: Mapping):
         translation=batch["t"],
         scale=batch["s"],
         hierarchy=batch.get("hierarchy"),
+        category_id=category_input_of(model, batch),
     )
 
 
@@ -736,7 +745,9 @@ def _module_class():
         def forward(self, batch: Mapping, training: bool):
             if training:
                 return training_forward(self.model, batch)
-            return self.model(batch["image"], batch["K_crop"])
+            return self.model(
+                batch["image"], batch["K_crop"], category_id=category_input_of(self.model, batch)
+            )
 
         def _world_size(self) -> int:
             trainer = self._trainer  # None outside a Trainer (direct calls in tests)

@@ -61,6 +61,13 @@ def register(subparsers) -> None:
         help="object box for --image, pixel-edge coordinates (repeat for several objects)",
     )
     objects.add_argument("--detections", type=Path, help="COCO-style detection JSON for --image")
+    parser.add_argument(
+        "--category",
+        action="append",
+        metavar="NAME",
+        help="category of the --box / --mask objects (name or 1-based id; once for all, or once "
+        "per object in order); needed by models that take the category (category_input)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument(
         "--backend", choices=("torch", "onnxruntime"), default="torch", help="inference engine"
@@ -73,6 +80,17 @@ def register(subparsers) -> None:
     parser.add_argument("--binary-ply", action="store_true", help="write binary PLY, not ASCII")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
+
+
+def _given_categories(args, count: int) -> list:
+    """--category values for ``count`` objects: one for all, or one per object (ids as ints)."""
+    given = getattr(args, "category", None) or []
+    if not given:
+        return [None] * count
+    if len(given) not in (1, count):
+        raise UserError(f"--category: {len(given)} values for {count} objects (give 1 or {count})")
+    values = [int(v) if v.isdigit() else v for v in given]
+    return values * count if len(values) == 1 else values
 
 
 def _objects_for_image(image_path: Path, image_hw, args, folder_mode: bool):
@@ -96,9 +114,11 @@ def _objects_for_image(image_path: Path, image_hw, args, folder_mode: bool):
         detections = read_detections(args.detections, image_hw)
     elif args.mask is not None:
         masks = masks_from_label_image(args.mask, image_hw)
-        return [geometry.mask_box(m) for m in masks], [None] * len(masks), [None] * len(masks)
+        boxes = [geometry.mask_box(m) for m in masks]
+        return boxes, _given_categories(args, len(boxes)), [None] * len(boxes)
     elif args.box:
-        return [list(b) for b in args.box], [None] * len(args.box), [None] * len(args.box)
+        boxes = [list(b) for b in args.box]
+        return boxes, _given_categories(args, len(boxes)), [None] * len(boxes)
     else:
         raise UserError("--image needs one of --box, --mask or --detections")
     labels = [d.category if d.category is not None else d.category_id for d in detections]

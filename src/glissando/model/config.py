@@ -83,6 +83,11 @@ class GlissandoConfig:
     # decoder's output points, so the decoder only has to predict the instance's deviation from
     # its category's shape (a shape prior in the manner of SPD, not in the paper).
     category_templates: bool = False
+    # The object's category is an input (as from a detector; `forward(..., category_id=...)`):
+    # its one-hot replaces the head's probabilities wherever they are used (decoder input,
+    # templates). The head, if trained, is still an auxiliary signal and is still scored.
+    # The paper's network takes no category ("a shared latent space across all categories").
+    category_input: bool = False
 
     # --- point-cloud VAE encoder (PointNet++, training only) -----------------------------------
     latent_dim: int = 256
@@ -171,7 +176,7 @@ class GlissandoConfig:
                 "GlissandoConfig.num_categories must be an int >= 0 (0 = no category head), "
                 f"got {self.num_categories!r}"
             )
-        for name in ("category_to_decoder", "category_templates"):
+        for name in ("category_to_decoder", "category_templates", "category_input"):
             if getattr(self, name) and self.num_categories == 0:
                 raise UserError(
                     f"GlissandoConfig.{name} needs the category head: set num_categories"

@@ -191,6 +191,29 @@ class GlissandoNet(nn.Module):
                 f"got {tuple(K_crop.shape)}"
             )
 
+    def _category_one_hot(self, category_id, b: int, dtype) -> torch.Tensor:
+        """``(B, C)`` one-hot of the given 1-based ``category_id (B,)`` (`category_input`)."""
+        count = self.config.num_categories
+        if category_id is None:
+            raise ValueError(
+                "GlissandoNet: this model takes the object's category (config.category_input): "
+                "pass category_id (B,), 1-based"
+            )
+        if category_id.shape != (b,) or category_id.is_floating_point():
+            raise ValueError(
+                f"GlissandoNet: category_id must be an integer tensor of shape ({b},), got "
+                f"{tuple(category_id.shape)} {category_id.dtype}"
+            )
+        # Value check only in eager mode (a traced graph cannot raise on data).
+        if not torch.jit.is_tracing() and not torch.compiler.is_compiling():
+            if bool(((category_id < 1) | (category_id > count)).any()):
+                raise ValueError(
+                    f"GlissandoNet: category_id must be in 1..{count} (1-based), got "
+                    f"{category_id.tolist()}"
+                )
+        classes = torch.arange(1, count + 1, device=category_id.device)
+        return (category_id[:, None] == classes).to(dtype)
+
     def _check_training_inputs(self, b, points, rotation, translation, scale) -> None:
         if points.dim() != 3 or points.shape[0] != b or points.shape[2] != 3:
             raise ValueError(f"GlissandoNet: points must be (B, N, 3), got {tuple(points.shape)}")
@@ -296,6 +319,7 @@ class GlissandoNet(nn.Module):
         translation: torch.Tensor | None = None,
         scale: torch.Tensor | None = None,
         hierarchy: dict | None = None,
+        category_id: torch.Tensor | None = None,
     ) -> GlissandoOutput:
         """``image (B, 3, H, W)`` float in [0, 1], ``K_crop (B, 3, 3)`` (crop pixels); training
         adds canonical ``points (B, N_gt, 3)`` and the pose ``rotation (B, 3, 3)``,
@@ -303,7 +327,8 @@ class GlissandoNet(nn.Module):
         `glissando.ops.build_point_hierarchy` with `GlissandoConfig.hierarchy_spec`).
 
         Without points (or with `point_encoder` off) ``z = 0`` and the encoder never runs; the
-        pose inputs are then ignored."""
+        pose inputs are then ignored. ``category_id (B,)`` integer, 1-based (``k + 1`` for the
+        config's ``k``-th category), is required with `category_input` and ignored otherwise."""
         self._check_inputs(image, K_crop)
         cfg = self.config
         b = image.shape[0]
@@ -335,11 +360,15 @@ class GlissandoNet(nn.Module):
         else:
             z = image.new_zeros(b, cfg.latent_dim)
 
-        category_logits = None
+        category_logits = category_weights = None
         if self.category_head is not None:
             category_logits = self.category_head(unet.bottleneck.mean(dim=(2, 3)))
+            if cfg.category_input:
+                category_weights = self._category_one_hot(category_id, b, image.dtype)
+            else:
+                category_weights = torch.softmax(category_logits, dim=1)
             if cfg.category_to_decoder:
-                z = torch.cat([z, torch.softmax(category_logits, dim=1)], dim=1)
+                z = torch.cat([z, category_weights], dim=1)
 
         extras: list[torch.Tensor | None] = [None] * 4
         if self.decoder_transforms is not None:
@@ -347,9 +376,8 @@ class GlissandoNet(nn.Module):
                 extras[layer - 1] = self.decoder_transforms[j](unet.features[j])
         points_pred, hidden = self.point_decoder(z, extras)
         if self.category_templates is not None:
-            # The class-probability mix of the templates: (B, C) @ (C, N * 3).
-            probs = torch.softmax(category_logits, dim=1)
-            mix = probs @ self.category_templates.flatten(1)
+            # The class-probability (or given one-hot) mix of the templates: (B, C) @ (C, N * 3).
+            mix = category_weights @ self.category_templates.flatten(1)
             points_pred = points_pred + mix.view_as(points_pred)
 
         if self.image_pose_pool is not None:
@@ -444,11 +472,13 @@ class FastGlissandoNet(nn.Module):
     def point_encoder(self) -> None:
         return None
 
-    def forward(self, image: torch.Tensor, K_crop: torch.Tensor) -> GlissandoOutput:
+    def forward(
+        self, image: torch.Tensor, K_crop: torch.Tensor, category_id: torch.Tensor | None = None
+    ) -> GlissandoOutput:
         with torch.inference_mode():
             if self.channels_last:
                 image = image.contiguous(memory_format=torch.channels_last)
-            return self.model(image, K_crop)
+            return self.model(image, K_crop, category_id=category_id)
 
 
 def fast_inference(model: GlissandoNet, channels_last: bool = True) -> FastGlissandoNet:
