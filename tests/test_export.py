@@ -188,7 +188,6 @@ def test_cli_export_onnx_and_safetensors(model, tmp_path, capsys):
 
 def test_models_that_take_the_category_export_a_category_input(tmp_path):
     from _tiny_model import perturbed_tiny_model
-
     from glissando.export import onnx_inputs
 
     model = perturbed_tiny_model(num_categories=6, category_templates=True, category_input=True)
