@@ -84,15 +84,18 @@ def main() -> int:
             hierarchy=None if args.no_hierarchy else HIERARCHY,
             progress=False,
         )
-        for i in range(len(dataset)):  # warm the caches (once per model, not measured)
-            dataset[i]
-        # CPU time of __getitem__ in this process (insensitive to other load on the machine).
-        cpu_start, n_cpu = time.process_time(), 0
-        while n_cpu < 200:
-            for i in range(len(dataset)):
-                dataset[i]
-            n_cpu += len(dataset)
-        cpu_ms = (time.process_time() - cpu_start) / n_cpu * 1000
+        cpu_ms = _cpu_ms_per_sample(dataset)
+        # data.cache_windows: the decoded pixels of each object kept after the first pass.
+        cached = NOCSDataset(
+            root,
+            "camera_train",
+            cache=Path(tmp) / "cache",
+            n_points=2048,
+            hierarchy=None if args.no_hierarchy else HIERARCHY,
+            progress=False,
+            cache_windows=True,
+        )
+        cached_ms = _cpu_ms_per_sample(cached)
         loader = torch.utils.data.DataLoader(
             SkipBadSamples(dataset),
             batch_size=args.batch_size,
@@ -125,6 +128,8 @@ def main() -> int:
         f"| CPU ms per sample (__getitem__, 1 process) | {cpu_ms:.2f} | "
         f"{1000 * args.workers / TARGET:.1f} (target at {args.workers} free cores) | "
         f"{1000 * args.workers / TARGET / cpu_ms:.2f} |\n"
+        f"| CPU ms per sample, `cache_windows` (decoded pixels kept) | {cached_ms:.2f} | "
+        f"{cpu_ms:.2f} (without) | {cpu_ms / cached_ms:.2f}x faster |\n"
         f"| index build, ms per image (1 process, wall) | {index_ms:.0f} | - | - |"
     )
     import os
@@ -134,6 +139,19 @@ def main() -> int:
         "wall-clock rate is shared with other processes"
     )
     return 0
+
+
+def _cpu_ms_per_sample(dataset, samples: int = 200) -> float:
+    """CPU time of ``__getitem__`` in this process (insensitive to other load on the machine),
+    after one warm-up pass (point and hierarchy caches, once per model; not measured)."""
+    for i in range(len(dataset)):
+        dataset[i]
+    cpu_start, count = time.process_time(), 0
+    while count < samples:
+        for i in range(len(dataset)):
+            dataset[i]
+        count += len(dataset)
+    return (time.process_time() - cpu_start) / count * 1000
 
 
 def _stand_in_hierarchy(points, hierarchy):

@@ -1,8 +1,8 @@
 # The `make demo` run: GlissandoConfig.demo() (64x64 crops, 512 points) trained on the
 # synthetic NOCS-format set that `glissando demo` generates (2,000 training frames of 240
 # instances per category, no distractors; glissando.demo.DEMO_DATA), sized for a 2-core CPU
-# (about 2.6 steps/s: 2,064 steps in about 13 minutes). Measured results and the diagnosis
-# behind every choice below: docs/results.md, Demo.
+# (about 3.4 steps/s with the cached crop windows: 2,580 steps in about 13 minutes). Measured
+# results and the diagnosis behind every choice below: docs/results.md, Demo.
 name: demo
 seed: 0
 model:
@@ -14,7 +14,15 @@ model:
   input_masked: true        # the paper's input: background pixels set to 0
   image_norm: batch         # learned the category faster than GroupNorm from scratch
   num_categories: 6         # auxiliary category head (not in the paper): a direct category
-  category_to_decoder: true # signal for the image encoder, its probabilities feed the decoder
+  category_to_decoder: true # signal for the image encoder; the category feeds the decoder
+  category_templates: true  # a learned point template per category + the decoder's deviation
+  # The category is an input, as from a detector and as the category-mean baseline is given it
+  # (not the paper's category-agnostic setting: there the head was right for ~85% of the unseen
+  # objects and the wrong ~15% cost more Chamfer than the right ones saved; docs/results.md).
+  category_input: true
+  # Pose and scale from the U-Net bottleneck instead of the point decoder's last layer (the
+  # paper's "image" ablation): 10deg10cm 10.8% vs 7.6% in the same run (docs/results.md).
+  pose_head: image
 data:
   dataset: nocs
   root: runs/demo/data
@@ -23,6 +31,7 @@ data:
   max_val_samples: 96
   num_workers: 1
   hierarchy_in_workers: true
+  cache_windows: true      # decode each object's pixels once, not every epoch (~0.5 GB)
   augment: true           # colour and crop-box jitter: held-out instances, not memorised ones
 loss:
   shape: chamfer          # the paper's other shape loss (its Tables 1-3 "Glissando-Net (Chamfer)")
@@ -35,17 +44,17 @@ loss:
   w_pose: 10.0
   pose_form: decoupled    # rotation gradient does not vanish while the depth is still off
   w_scale: 1.0
-  w_category: 10.0
+  w_category: 30.0
   symmetry: canonicalize
 optim:
   optimizer: adam
   lr: 1.0e-3
   weight_decay: 0.0
-  milestones: [8, 11]
+  milestones: [10, 14]
   gammas: [0.3, 0.3]
   warmup_steps: 30
 trainer:
-  max_epochs: 12
+  max_epochs: 15
   batch_size: 32
   accelerator: cpu
   devices: 1
@@ -53,6 +62,6 @@ trainer:
   precision: 32-true
   log_every_n_steps: 10
   checkpoint_every_n_steps: 100
-  val_every_n_epochs: 6
+  val_every_n_epochs: 5
   monitor: val/chamfer_x1000
   monitor_mode: min

@@ -56,6 +56,8 @@ def tiny_overrides(root: Path, **extra) -> list[str]:
         "model.image_norm": "group",
         "model.num_categories": 0,
         "model.category_to_decoder": False,
+        "model.category_templates": False,
+        "model.category_input": False,
     }
     values.update(extra)
     return [f"{k}={v}" for k, v in values.items()]
