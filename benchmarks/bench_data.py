@@ -76,25 +76,16 @@ def main() -> int:
             root, "camera_train", use_cache=False, num_workers=1, progress=False
         )
         index_ms = (time.perf_counter() - index_start) / max(index["num_images"], 1) * 1000
-        dataset = NOCSDataset(
-            root,
-            "camera_train",
+        options = dict(
             cache=Path(tmp) / "cache",
             n_points=2048,
             hierarchy=None if args.no_hierarchy else HIERARCHY,
             progress=False,
         )
+        dataset = NOCSDataset(root, "camera_train", **options)
         cpu_ms = _cpu_ms_per_sample(dataset)
         # data.cache_windows: the decoded pixels of each object kept after the first pass.
-        cached = NOCSDataset(
-            root,
-            "camera_train",
-            cache=Path(tmp) / "cache",
-            n_points=2048,
-            hierarchy=None if args.no_hierarchy else HIERARCHY,
-            progress=False,
-            cache_windows=True,
-        )
+        cached = NOCSDataset(root, "camera_train", cache_windows=True, **options)
         cached_ms = _cpu_ms_per_sample(cached)
         loader = torch.utils.data.DataLoader(
             SkipBadSamples(dataset),
