@@ -225,3 +225,48 @@ def test_models_that_take_the_category_get_it_from_the_command_line(tmp_path, ca
     flags = ["--category", "mug", "--category", "can", "--category", "bowl"]
     assert cli.main([*base, *flags, "--out", str(tmp_path / "three")]) == 2
     assert "--category: 3 values for 2 objects" in capsys.readouterr().err
+
+
+def test_mask_inputs_reach_models_trained_on_masked_crops(tmp_path):
+    """--mask (and detection masks) are passed on as masks, so a model trained on masked crops
+    gets masked crops, as from `Predictor.predict(masks=...)`, without the boxes-only warning."""
+    import warnings
+
+    from glissando.predict import Predictor, masks_from_label_image
+
+    torch.manual_seed(0)
+    model = GlissandoNet(GlissandoConfig.tiny().replace(input_masked=True)).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    save_pretrained(model, tmp_path / "weights", CATEGORIES)
+    Image.fromarray(_image()).save(tmp_path / "scene.png")
+    Image.fromarray(_labels()).save(tmp_path / "labels.png")
+    rle = rle_encode(_labels() == 2)
+    (tmp_path / "dets.json").write_text(json.dumps([{"segmentation": rle, "category_id": 4}]))
+    base = ["predict", str(tmp_path / "weights"), "--image", str(tmp_path / "scene.png"),
+            "--intrinsics", *INTRINSICS]  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the "pass masks" warning would fail the run
+        assert (
+            cli.main([*base, "--mask", str(tmp_path / "labels.png"), "--out", str(tmp_path / "m")])
+            == 0
+        )
+        assert (
+            cli.main(
+                [*base, "--detections", str(tmp_path / "dets.json"), "--out", str(tmp_path / "d")]
+            )
+            == 0
+        )
+    masks = masks_from_label_image(tmp_path / "labels.png", (120, 160))
+    K = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
+    expected = Predictor.from_pretrained(tmp_path / "weights").predict(_image(), K, masks=masks)
+    for k in range(2):
+        got = _read_ply_xyz(tmp_path / "m" / "scene" / f"object_{k:02d}" / "canonical.ply")
+        np.testing.assert_allclose(got, expected[k].points_canonical, atol=1e-5)
+    from_detection = _read_ply_xyz(tmp_path / "d" / "scene" / "object_00" / "canonical.ply")
+    np.testing.assert_allclose(from_detection, expected[1].points_canonical, atol=1e-5)
+    boxes_only = Predictor.from_pretrained(tmp_path / "weights")
+    with pytest.warns(UserWarning, match="masked crops"):
+        unmasked = boxes_only.predict(_image(), K, boxes=[expected[1].object_box])
+    assert not np.allclose(unmasked[0].points_canonical, expected[1].points_canonical, atol=1e-5)

@@ -94,9 +94,14 @@ def _given_categories(args, count: int) -> list:
 
 
 def _objects_for_image(image_path: Path, image_hw, args, folder_mode: bool):
-    """(boxes, categories, category ids, scores) of one image's objects."""
+    """(boxes, masks or None, categories, scores) of one image's objects. Masks are returned
+    when every object has one, so that models trained on masked crops get masked crops."""
     from glissando import geometry
     from glissando.predict import masks_from_label_image, read_detections
+
+    def from_masks(masks):
+        boxes = [geometry.mask_box(m) for m in masks]
+        return boxes, masks, _given_categories(args, len(boxes)), [None] * len(boxes)
 
     if folder_mode:
         detections_path = image_path.with_suffix(".json")
@@ -104,8 +109,7 @@ def _objects_for_image(image_path: Path, image_hw, args, folder_mode: bool):
         if detections_path.is_file():
             detections = read_detections(detections_path, image_hw)
         elif mask_path.is_file():
-            masks = masks_from_label_image(mask_path, image_hw)
-            return [geometry.mask_box(m) for m in masks], [None] * len(masks), [None] * len(masks)
+            return from_masks(masks_from_label_image(mask_path, image_hw))
         else:
             raise UserError(
                 f"{image_path}: no {detections_path.name} or {mask_path.name} beside it"
@@ -113,16 +117,17 @@ def _objects_for_image(image_path: Path, image_hw, args, folder_mode: bool):
     elif args.detections is not None:
         detections = read_detections(args.detections, image_hw)
     elif args.mask is not None:
-        masks = masks_from_label_image(args.mask, image_hw)
-        boxes = [geometry.mask_box(m) for m in masks]
-        return boxes, _given_categories(args, len(boxes)), [None] * len(boxes)
+        return from_masks(masks_from_label_image(args.mask, image_hw))
     elif args.box:
         boxes = [list(b) for b in args.box]
-        return boxes, _given_categories(args, len(boxes)), [None] * len(boxes)
+        return boxes, None, _given_categories(args, len(boxes)), [None] * len(boxes)
     else:
         raise UserError("--image needs one of --box, --mask or --detections")
     labels = [d.category if d.category is not None else d.category_id for d in detections]
-    return [d.box for d in detections], labels, [d.score for d in detections]
+    masks = [d.mask for d in detections]
+    if not masks or any(m is None for m in masks):
+        masks = None  # boxes for all (the Predictor warns if the model wants masked crops)
+    return [d.box for d in detections], masks, labels, [d.score for d in detections]
 
 
 def _write_outputs(image_path: Path, pixels, K, predictions, out_dir: Path, binary):
@@ -160,10 +165,15 @@ def _predict_one(predictor, image_path: Path, K, args, folder_mode: bool, out_ro
     from glissando.predict import load_image
 
     pixels = load_image(image_path)
-    boxes, labels, scores = _objects_for_image(image_path, pixels.shape[:2], args, folder_mode)
+    boxes, masks, labels, scores = _objects_for_image(
+        image_path, pixels.shape[:2], args, folder_mode
+    )
     if not boxes:
         raise UserError(f"{image_path}: no objects (the detection list is empty)")
-    predictions = predictor.predict(pixels, K, boxes=boxes, categories=labels, scores=scores)
+    # Masks when every object has one: the crops are then masked for models trained on masked
+    # crops (config input_masked), and the boxes are the masks' boxes either way.
+    objects = dict(masks=masks) if masks is not None else dict(boxes=boxes)
+    predictions = predictor.predict(pixels, K, **objects, categories=labels, scores=scores)
     out_dir = out_root / image_path.stem
     _write_outputs(image_path, pixels, K, predictions, out_dir, args.binary_ply)
     return len(predictions)
