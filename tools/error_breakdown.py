@@ -6,7 +6,7 @@ For a model with the auxiliary category head (``model.num_categories``), runs it
 ``glissando evaluate`` does: z = 0, no augmentation) and prints, per true category: the objects,
 the head's accuracy, the mean Chamfer x1000 over all objects / those the head got right / those it
 got wrong, the category-mean baseline's Chamfer x1000 on the same objects (the medoid training
-shape of the true category, `glissando.evaluate.CategoryMeanBaseline`), and the confusion row
+shape of the true category, `glissando.evaluate.category_mean_records`), and the confusion row
 (predicted categories). Means over the categories close the table, as in the report.
 """
 
@@ -19,8 +19,8 @@ import numpy as np
 
 from glissando.data.schema import NOCS_CATEGORIES
 from glissando.evaluate import (
-    CategoryMeanBaseline,
-    baseline_records,
+    category_mean_records,
+    evaluation_data_config,
     object_metrics,
     predict_dataset,
 )
@@ -39,16 +39,12 @@ def main() -> None:
     model, hparams = load_checkpoint_model(checkpoint)
     if model.category_head is None:
         raise SystemExit(f"{checkpoint}: the model has no category head (model.num_categories)")
-    data_cfg = dict(hparams["train"]["data"], root=root, augment=False, occlusion=None)
-    data_cfg["hierarchy_in_workers"] = False
+    data_cfg = evaluation_data_config(hparams, root)
     dataset = build_dataset(data_cfg, split, model.config, training=False)
     records, _ = predict_dataset(model, dataset, keep_images=1)
     object_metrics(records)
     train_set = build_dataset(data_cfg, "camera_train", model.config, training=False)
-    baseline = CategoryMeanBaseline().fit(train_set, max_samples=600)
-    size = records[0]["image"].shape[-1], records[0]["image"].shape[-2]
-    base = baseline_records(baseline, records, size)
-    object_metrics(base)
+    base = category_mean_records(train_set, records)
 
     header = "category  n  head acc  Chamfer all / right / wrong  baseline  predicted as"
     print(f"{checkpoint} on {split} ({len(records)} objects)\n{header}")

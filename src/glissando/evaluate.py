@@ -448,6 +448,17 @@ class CategoryMeanBaseline:
         }
 
 
+def category_mean_records(train_set, records: Sequence[Mapping[str, Any]]) -> list[dict]:
+    """The category-mean baseline, fitted on up to 600 objects of ``train_set``, in place of
+    the model in ``records`` (from `predict_dataset`, the first with its ``image``), scored by
+    `object_metrics`."""
+    mean = CategoryMeanBaseline().fit(train_set, max_samples=600)
+    H, W = records[0]["image"].shape[-2:] if "image" in records[0] else (0, 0)
+    mean_records = baseline_records(mean, records, (int(W), int(H)))
+    object_metrics(mean_records)
+    return mean_records
+
+
 def baseline_records(
     baseline: CategoryMeanBaseline, records: Sequence[Mapping[str, Any]], image_size_wh
 ) -> list[dict]:
@@ -670,6 +681,18 @@ def _figure_items(records: Sequence[Mapping[str, Any]], count: int) -> list[Mapp
     return [records[i] for i in chosen[:count]]
 
 
+def evaluation_data_config(hparams: Mapping, data_root: str | Path) -> dict:
+    """A checkpoint's training ``data`` config as evaluation uses it: ``data_root`` as root, no
+    augmentation, no occlusion, no point hierarchy."""
+    return dict(
+        hparams["train"]["data"],
+        root=str(data_root),
+        occlusion=None,
+        augment=False,
+        hierarchy_in_workers=False,
+    )
+
+
 def evaluate(
     checkpoint: str | Path,
     data_root: str | Path,
@@ -698,11 +721,7 @@ def evaluate(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model, hparams = load_checkpoint_model(checkpoint)
-    data_cfg = dict(hparams["train"]["data"])
-    data_cfg["root"] = str(data_root)
-    data_cfg["occlusion"] = None
-    data_cfg["augment"] = False
-    data_cfg["hierarchy_in_workers"] = False
+    data_cfg = evaluation_data_config(hparams, data_root)
     model_config = model.config if hasattr(model, "config") else None
     categories = list(hparams.get("categories") or [])
 
@@ -753,10 +772,7 @@ def evaluate(
             say(f"evaluate: no category-mean baseline ({err})")
             train_set = None
         if train_set is not None and len(train_set):
-            mean = CategoryMeanBaseline().fit(train_set, max_samples=600)
-            H, W = records[0]["image"].shape[-2:] if "image" in records[0] else (0, 0)
-            mean_records = baseline_records(mean, records, (int(W), int(H)))
-            object_metrics(mean_records)
+            mean_records = category_mean_records(train_set, records)
             methods["category mean (medoid shape, mean pose)"] = aggregate(mean_records, present)
             maps["category mean (medoid shape, mean pose)"] = nocs_map_metrics(
                 image_results(mean_records)

@@ -57,7 +57,7 @@ __all__ = [
 def onnx_inputs(config) -> tuple[str, ...]:
     """The graph's input names for a model config: `ONNX_INPUTS`, plus ``category_id`` for a
     model that takes the category (``config.category_input``)."""
-    extra = (CATEGORY_INPUT,) if getattr(config, "category_input", False) else ()
+    extra = (CATEGORY_INPUT,) if config.category_input else ()
     return ONNX_INPUTS + extra
 
 
@@ -87,7 +87,7 @@ def _example_inputs(config, batch: int):
     K_crop = torch.tensor(
         [[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]]
     ).expand(batch, 3, 3)
-    if getattr(config, "category_input", False):
+    if config.category_input:
         category_id = torch.arange(batch, dtype=torch.int64) % config.num_categories + 1
         return image, K_crop.contiguous(), category_id
     return image, K_crop.contiguous()

@@ -403,11 +403,12 @@ class _OnnxRunner:
     ) -> dict[str, np.ndarray]:
         import torch
 
+        from glissando.export import CATEGORY_INPUT
         from glissando.geometry import quaternion_to_matrix
 
         feeds = {"image": images, "K_crop": K_crop}
         if category_id is not None:
-            feeds["category_id"] = category_id
+            feeds[CATEGORY_INPUT] = category_id
         points, quaternion, translation, scale = self.session.run(None, feeds)
         rotation = quaternion_to_matrix(torch.from_numpy(quaternion)).numpy()
         return {
@@ -530,7 +531,7 @@ class Predictor:
         if K_crop.shape != (len(crops), 3, 3):
             raise UserError(f"K_crop: expected ({len(crops)}, 3, 3), got {K_crop.shape}")
         ids = None
-        if getattr(self.config, "category_input", False):
+        if self.config.category_input:
             if category_id is None:
                 raise UserError(
                     "category_id: this model takes each object's category as input "
@@ -640,7 +641,7 @@ class Predictor:
         K_crops = np.stack([geometry.crop_intrinsics(K, b, (out_w, out_h)) for b in crop_boxes])
         named = [self._category(categories[i] if categories else None, i) for i in range(count)]
         category_ids = None
-        if getattr(self.config, "category_input", False):
+        if self.config.category_input:
             for i, (name, category_id) in enumerate(named):
                 if category_id is None:
                     raise UserError(

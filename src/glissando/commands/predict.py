@@ -84,7 +84,7 @@ def register(subparsers) -> None:
 
 def _given_categories(args, count: int) -> list:
     """--category values for ``count`` objects: one for all, or one per object (ids as ints)."""
-    given = getattr(args, "category", None) or []
+    given = args.category or []
     if not given:
         return [None] * count
     if len(given) not in (1, count):

@@ -115,15 +115,20 @@ def _exact_assignment(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(np.stack(perms)).to(x.device)
 
 
+# Defaults shared by `auction_assignment` and the compiled points path.
+_SCALE_FACTOR = 5.0  # eps shrinks by this factor per phase
+_MAX_ROUNDS = 1_000_000  # safety limit on bidding rounds (x N single bids when compiled)
+
+
 @torch.no_grad()
 def auction_assignment(
     cost: torch.Tensor,
     rel_tol: float = 0.01,
-    scale_factor: float = 5.0,
+    scale_factor: float = _SCALE_FACTOR,
     phase_tail_fraction: float = 0.0,
     sequential_tail: int = 4,
     candidates: int = 32,
-    max_rounds: int = 1_000_000,
+    max_rounds: int = _MAX_ROUNDS,
     cpu_path: str | None = None,
 ) -> torch.Tensor:
     """Near-optimal assignment of an equal-size cost matrix by the auction algorithm.
@@ -787,7 +792,7 @@ def _auction_numba(
 
 
 def _auction_numba_points(
-    x: torch.Tensor, y: torch.Tensor, rel_tol: float, scale_factor: float = 5.0
+    x: torch.Tensor, y: torch.Tensor, rel_tol: float, scale_factor: float = _SCALE_FACTOR
 ) -> np.ndarray:
     """Compiled auction from points (B, N, 3), (B, N, 3) -> (B, N) int64; each thread builds
     its cloud's distance matrix (no (B, N, N) tensor)."""
@@ -796,7 +801,7 @@ def _auction_numba_points(
     batch, n, _ = xs.shape
     if batch == 0:
         return np.zeros((0, n), dtype=np.int64)
-    settings = _numba_settings(rel_tol, scale_factor, 1_000_000, n)
+    settings = _numba_settings(rel_tol, scale_factor, _MAX_ROUNDS, n)
     return _solve_clouds(lambda b: _nb_auction_points(xs[b], ys[b], *settings), batch, settings[-1])
 
 
