@@ -6,7 +6,7 @@ PIP    := $(PY) -m pip
 STAMP  := $(VENV)/.installed
 DEB_PACKAGES := libegl1 libgl1-mesa-dri chromium chromium-driver
 
-.PHONY: setup test lint pytest demo bench clean
+.PHONY: setup test lint pytest demo reproduce bench clean
 
 setup: $(STAMP)
 
@@ -38,6 +38,11 @@ test: lint pytest
 
 demo: setup
 	$(VENV)/bin/glissando demo --out runs/demo
+
+# The paper's ablations on the synthetic benchmark (docs/reproduction.md): hours on a CPU;
+# resumable, finished runs skipped; records in docs/reproduction/, tables in docs/results.md.
+reproduce: setup
+	$(VENV)/bin/glissando reproduce --out runs/reproduce --doc docs/results.md
 
 bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

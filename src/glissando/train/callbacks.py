@@ -80,6 +80,28 @@ class StepCheckpoint(pl.Callback):
         self._save(trainer, pl_module)
 
 
+def snapshot_path(dirpath: Path, step: int) -> Path:
+    """The checkpoint that ``trainer.save_at_steps`` keeps of optimizer step ``step``."""
+    return Path(dirpath) / f"step_{int(step):07d}.ckpt"
+
+
+class StepSnapshots(pl.Callback):
+    """Keep a checkpoint of each optimizer step in ``steps`` (:func:`snapshot_path`).
+
+    A budget curve evaluates these: one run gives every point. Steps already written (before a
+    resume) are left as they are.
+    """
+
+    def __init__(self, dirpath: Path, steps):
+        self.dirpath = Path(dirpath)
+        self.steps = frozenset(int(s) for s in steps)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        step = trainer.global_step
+        if step in self.steps and not snapshot_path(self.dirpath, step).is_file():
+            trainer.save_checkpoint(snapshot_path(self.dirpath, step), weights_only=False)
+
+
 class ExitAfterStep(pl.Callback):
     """Test hook (env ``GLISSANDO_EXIT_AFTER_STEP``): ``os._exit`` after that step (a kill)."""
 

@@ -85,6 +85,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "sync_batchnorm": False,  # DDP: global BatchNorm statistics (model.image_norm=batch)
         "log_every_n_steps": 10,
         "checkpoint_every_n_steps": 500,
+        # Keep a checkpoint of these optimizer steps too (checkpoints/step_NNNNNNN.ckpt): the
+        # points of a budget curve from one run.
+        "save_at_steps": [],
         "val_every_n_epochs": 1,
         "limit_val_batches": 1.0,
         "monitor": "val/chamfer_x1000",
@@ -215,6 +218,10 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     ),
     "trainer.num_nodes": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
     "trainer.checkpoint_every_n_steps": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    "trainer.save_at_steps": (
+        lambda v: isinstance(v, list) and all(_is_int(m) and m >= 1 for m in v),
+        "a list of optimizer steps (integers >= 1)",
+    ),
     "trainer.log_every_n_steps": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
     "trainer.max_epochs": (lambda v: _is_int(v) and (v >= 1 or v == -1), "an integer >= 1 or -1"),
     "trainer.max_steps": (lambda v: _is_int(v) and (v >= 1 or v == -1), "an integer >= 1 or -1"),

@@ -5,6 +5,7 @@ A run directory ``RUN`` holds::
     RUN/config.yaml               resolved config (resume reads it back)
     RUN/checkpoints/last.ckpt     every ``trainer.checkpoint_every_n_steps`` steps and at the end
     RUN/checkpoints/best.ckpt     best validation ``trainer.monitor`` so far
+    RUN/checkpoints/step_NNNNNNN.ckpt  the steps of ``trainer.save_at_steps``
     RUN/metrics.csv               long-format log: step, epoch, name, value (survives resume)
     RUN/tensorboard/              TensorBoard event files
     RUN/summary.json              written when training finishes
@@ -39,6 +40,7 @@ from glissando.train.callbacks import (
     ExitAfterStep,
     ResumableCSVLogger,
     StepCheckpoint,
+    StepSnapshots,
     TextProgress,
 )
 from glissando.train.config import model_config_from, save_config, validate_config
@@ -114,8 +116,11 @@ def fit(
         StepCheckpoint(checkpoint_dir, trainer_cfg["checkpoint_every_n_steps"]),
         LearningRateMonitor(logging_interval="step"),
     ]
+    if trainer_cfg["save_at_steps"]:
+        callbacks.append(StepSnapshots(checkpoint_dir, trainer_cfg["save_at_steps"]))
     has_val = data_module.val_set is not None
-    if has_val and trainer_cfg["monitor"]:
+    keeps_best = has_val and bool(trainer_cfg["monitor"])
+    if keeps_best:
         callbacks.append(
             ModelCheckpoint(
                 dirpath=checkpoint_dir,
@@ -163,7 +168,9 @@ def fit(
         logger=loggers,
         plugins=[AtomicCheckpointIO()],
         enable_progress_bar=bar == "tqdm",
-        enable_checkpointing=True,
+        # Without validation there is no best checkpoint to keep, and Lightning would add its own
+        # epoch-end ModelCheckpoint (StepCheckpoint writes last.ckpt either way).
+        enable_checkpointing=keeps_best,
         enable_model_summary=False,
         deterministic=trainer_cfg["deterministic"],
         use_distributed_sampler=False,  # the data module makes its own (see _loader)
