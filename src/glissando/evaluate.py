@@ -96,6 +96,47 @@ def _batches(dataset, batch_size: int, num_workers: int):
     yield from loader
 
 
+def _network_predictions(model, batch: Mapping, device: str) -> dict[str, np.ndarray]:
+    """``pred_points (B, N, 3)``, ``R_pred (B, 3, 3)``, ``t_pred (B, 3)``, ``s_pred (B,)`` (and
+    ``category_pred_id (B,)`` for a model with the auxiliary category head) of one collated
+    batch, from a ``GlissandoNet`` (torch, no_grad) or a :class:`glissando.predict.Predictor`
+    (its :meth:`~glissando.predict.Predictor.run_crops`, whatever its backend: onnxruntime, int8
+    included)."""
+    from glissando.predict import Predictor
+    from glissando.train.module import category_input_of
+
+    category_id = category_input_of(model, batch)
+    if isinstance(model, Predictor):
+        out = model.run_crops(
+            batch["image"].float().numpy(),
+            batch["K_crop"].float().numpy(),
+            None if category_id is None else category_id.numpy(),
+        )
+        return {
+            "pred_points": out["points"],
+            "R_pred": out["rotation"],
+            "t_pred": out["translation"],
+            "s_pred": out["scale"].reshape(-1),
+        }
+    output = model(
+        batch["image"].to(device),
+        batch["K_crop"].to(device),
+        category_id=None if category_id is None else category_id.to(device),
+    )
+    pred = {
+        "pred_points": output.points.float().cpu().numpy(),
+        "R_pred": output.rotation.float().cpu().numpy(),
+        "t_pred": output.translation.float().cpu().numpy(),
+        "s_pred": output.scale.float().reshape(-1).cpu().numpy(),
+    }
+    if output.category_logits is not None:
+        from glissando.model import predicted_category_ids
+
+        # The auxiliary category head's guess, scored as category_acc.
+        pred["category_pred_id"] = predicted_category_ids(output.category_logits).cpu().numpy()
+    return pred
+
+
 def predict_dataset(
     model,
     dataset,
@@ -107,6 +148,10 @@ def predict_dataset(
 ) -> tuple[list[dict[str, Any]], int]:
     """Run ``model`` (eval mode, z = 0) over ``dataset``.
 
+    ``model`` is a ``GlissandoNet`` (run with torch on ``device``) or a
+    :class:`glissando.predict.Predictor` (its own backend and device: an exported ONNX model,
+    int8 included, is evaluated by exactly the code that evaluates the network).
+
     Returns ``(records, skipped)``: one dict of numpy arrays per object (``pred_points (N,3)``,
     ``R_pred``, ``t_pred``, ``s_pred``, ground truth ``points``, ``R``, ``t``, ``s``, ``K_crop``,
     ``category``, ``symmetric``, ``handle_visible``, ``image_id``, ``instance_id``, ``crop_box``;
@@ -115,9 +160,10 @@ def predict_dataset(
     """
     import torch
 
-    from glissando.train.module import category_input_of
+    from glissando.predict import Predictor
 
-    model = model.to(device).eval()
+    if not isinstance(model, Predictor):
+        model = model.to(device).eval()
     records: list[dict[str, Any]] = []
     skipped = 0
     total = len(dataset)
@@ -128,24 +174,7 @@ def predict_dataset(
                 skipped += batch_size
                 continue
             skipped += len(batch.get("skipped") or [])
-            category_id = category_input_of(model, batch)
-            output = model(
-                batch["image"].to(device),
-                batch["K_crop"].to(device),
-                category_id=None if category_id is None else category_id.to(device),
-            )
-            pred = {
-                "pred_points": output.points.float().cpu().numpy(),
-                "R_pred": output.rotation.float().cpu().numpy(),
-                "t_pred": output.translation.float().cpu().numpy(),
-                "s_pred": output.scale.float().reshape(-1).cpu().numpy(),
-            }
-            if output.category_logits is not None:
-                from glissando.model import predicted_category_ids
-
-                # The auxiliary category head's guess, scored as category_acc.
-                ids = predicted_category_ids(output.category_logits)
-                pred["category_pred_id"] = ids.cpu().numpy()
+            pred = _network_predictions(model, batch, device)
             B = pred["R_pred"].shape[0]
             for i in range(B):
                 record = {k: v[i] for k, v in pred.items()}

@@ -60,6 +60,7 @@ DEFAULT_OPSET = 17
 __all__ = [
     "export_onnx",
     "quantize_onnx_int8",
+    "calibration_inputs",
     "onnx_quantization",
     "InferenceGraph",
     "example_inputs",
@@ -121,6 +122,7 @@ def export_onnx(
     dynamo: bool = False,
     categories: list[str] | None = None,
     quantize: str | None = None,
+    calibration=None,
 ) -> bytes:
     """Export a ``GlissandoNet``'s inference graph to ONNX.
 
@@ -135,6 +137,8 @@ def export_onnx(
         categories: category names, used when ``meta`` is None.
         quantize: None (float32) or ``"int8"`` (:func:`quantize_onnx_int8` of the exported
             graph).
+        calibration: with ``quantize="int8"``, the calibration inputs of static quantization
+            (:func:`quantize_onnx_int8`); None: dynamic quantization of the FC layers.
 
     Returns:
         The serialised ONNX model (also written to ``out`` when given).
@@ -147,6 +151,8 @@ def export_onnx(
         raise UserError(f"--opset: ONNX export needs opset >= 17, got {opset}")
     if quantize is not None and quantize not in QUANTIZATIONS:
         raise UserError(f"--quantize: must be one of {', '.join(QUANTIZATIONS)}, got {quantize!r}")
+    if calibration is not None and quantize is None:
+        raise UserError("calibration: only for quantize='int8' (--quantize int8)")
     config = model.config
     if meta is None:
         meta = weights_config(config, categories or [])
@@ -203,7 +209,7 @@ def export_onnx(
     onnx.checker.check_model(proto)
     data = proto.SerializeToString()
     if quantize == "int8":
-        data = quantize_onnx_int8(data)
+        data = quantize_onnx_int8(data, calibration)
     if out is not None:
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -233,25 +239,45 @@ def verify_onnx(model, model_bytes, batch_sizes=(1, 4), seed: int = 0) -> float:
     return worst
 
 
-def quantize_onnx_int8(model_bytes: bytes) -> bytes:
-    """int8 dynamic quantization (onnxruntime) of an exported graph's fully connected layers.
+def quantize_onnx_int8(model_bytes: bytes, calibration=None) -> bytes:
+    """int8 quantization (onnxruntime) of an exported graph.
 
-    Every ``MatMul`` whose weight is a constant becomes a dynamically quantized product: int8
-    weights with one scale per output channel, the activation quantized to uint8 per call
-    (``DynamicQuantizeLinear``). Everything else (convolutions, normalisation, the pose
-    decoding) stays float32. The metadata is kept and :data:`ONNX_QUANTIZATION_KEY` set to
-    ``"int8"``.
+    Without ``calibration``: **dynamic** quantization of the fully connected layers. Every
+    ``MatMul`` whose weight is a constant becomes a dynamically quantized product: int8 weights
+    with one scale per output channel, the activation quantized to uint8 per call (one scale per
+    call, over the whole batch: ``DynamicQuantizeLinear``). Everything else (convolutions,
+    normalisation, the pose decoding) stays float32.
+
+    With ``calibration``: **static** quantization of the convolutions and the fully connected
+    layers (QDQ format; ``QLinearConv`` / ``QLinearMatMul`` once onnxruntime fuses it): int8
+    weights per output channel, uint8 activations with fixed scales set by the min / max that
+    each layer's input takes over the calibration crops (``CalibrationMethod.MinMax``).
+    Normalisation, transposed convolutions and the pose decoding stay float32.
+
+    The metadata is kept and :data:`ONNX_QUANTIZATION_KEY` set to ``"int8"`` (dynamic) or
+    ``"int8-static"``.
 
     Args:
         model_bytes: a serialised model from :func:`export_onnx` (float32).
+        calibration: None, or a non-empty sequence of input tuples in `onnx_inputs` order
+            (numpy ``image (B, 3, H, W)`` float32, ``K_crop (B, 3, 3)`` float32 [, ``category_id
+            (B,)`` int64]): crops like those the model will see (:func:`calibration_inputs`).
 
     Returns:
         The serialised quantized model.
     """
+    import logging
     import tempfile
 
     import onnx
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_dynamic,
+        quantize_static,
+    )
 
     proto = onnx.load_from_string(model_bytes)
     _gemm_as_matmul(proto)
@@ -259,27 +285,94 @@ def quantize_onnx_int8(model_bytes: bytes) -> bytes:
     fc_layers = [n for n in proto.graph.node if n.op_type == "MatMul" and n.input[1] in constants]
     if not fc_layers:
         raise UserError("int8 quantization: the graph has no fully connected layer to quantize")
+    names = [i.name for i in proto.graph.input]
+    if calibration is not None:
+        calibration = list(calibration)
+        if not calibration:
+            raise UserError("int8 quantization: the calibration set is empty")
+        for index, inputs in enumerate(calibration):
+            if len(inputs) != len(names):
+                raise UserError(
+                    f"int8 calibration input {index}: expected {len(names)} arrays "
+                    f"({', '.join(names)}), got {len(inputs)}"
+                )
+
+    class Crops(CalibrationDataReader):
+        def __init__(self):
+            self.items = iter(calibration or [])
+
+        def get_next(self):
+            inputs = next(self.items, None)
+            return None if inputs is None else dict(zip(names, inputs))
+
+    root = logging.getLogger()
+    level = root.level
     with tempfile.TemporaryDirectory(prefix="glissando-int8-") as folder:
         source, target = Path(folder) / "float32.onnx", Path(folder) / "int8.onnx"
         onnx.save(proto, source)
-        quantize_dynamic(
-            source,
-            target,
-            op_types_to_quantize=["MatMul"],
-            per_channel=True,
-            weight_type=QuantType.QInt8,
-            extra_options={"MatMulConstBOnly": True},
-        )
+        # The quantizer logs a pre-processing hint through the root logger on every call; its
+        # shape inference is not needed here (the exported graph carries the shapes it uses).
+        root.setLevel(max(level, logging.ERROR))
+        try:
+            if calibration is None:
+                quantize_dynamic(
+                    source,
+                    target,
+                    op_types_to_quantize=["MatMul"],
+                    per_channel=True,
+                    weight_type=QuantType.QInt8,
+                    extra_options={"MatMulConstBOnly": True},
+                )
+            else:
+                quantize_static(
+                    source,
+                    target,
+                    Crops(),
+                    quant_format=QuantFormat.QDQ,
+                    op_types_to_quantize=["Conv", "MatMul"],
+                    per_channel=True,
+                    activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QInt8,
+                    calibrate_method=CalibrationMethod.MinMax,
+                    extra_options={"MatMulConstBOnly": True},
+                )
+        finally:
+            root.setLevel(level)
         quantized = onnx.load(target)
     metadata = {entry.key: entry.value for entry in quantized.metadata_props}
     if metadata.get(ONNX_METADATA_KEY) is None:  # keep the config whatever the tool copies
         entry = quantized.metadata_props.add()
         entry.key, entry.value = ONNX_METADATA_KEY, _metadata(proto)[ONNX_METADATA_KEY]
     entry = quantized.metadata_props.add()
-    entry.key, entry.value = ONNX_QUANTIZATION_KEY, "int8"
+    entry.key = ONNX_QUANTIZATION_KEY
+    entry.value = "int8" if calibration is None else "int8-static"
     quantized.producer_name = "glissando"
     onnx.checker.check_model(quantized)
     return quantized.SerializeToString()
+
+
+def calibration_inputs(config, dataset, count: int, seed: int = 0) -> list[tuple]:
+    """Inputs for static int8 calibration: ``count`` samples (or all, if fewer) drawn without
+    replacement (seeded) from ``dataset`` (samples in the schema of docs/internals.md: crops as
+    the model sees them), one crop per tuple, in `onnx_inputs` order."""
+    import numpy as np
+
+    if count < 1:
+        raise UserError(f"calibration samples: expected at least 1, got {count}")
+    if len(dataset) == 0:
+        raise UserError("calibration: the dataset has no samples")
+    order = np.random.default_rng(seed).permutation(len(dataset))[:count]
+    inputs = []
+    for index in order:
+        sample = dataset[int(index)]
+        crop = (
+            sample["image"][None].float().numpy(),
+            sample["K_crop"][None].float().numpy(),
+        )
+        if config.category_input:
+            crop += (np.array([int(sample["category_id"])], dtype=np.int64),)
+        inputs.append(crop)
+    return inputs
 
 
 def _gemm_as_matmul(proto) -> None:
