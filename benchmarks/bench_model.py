@@ -5,8 +5,10 @@ Measured in one run:
 - the machine's float32 matrix-multiply rate (2048 x 2048 matmul), its memory read bandwidth
   (summing a 256 MiB tensor) and the bandwidth of a batch-1 fully connected layer (a
   matrix-vector product over 256 MB of weights, what the point decoder does per frame);
-- inference latency of the paper config at batch 1 (eager `torch.no_grad`, and
-  `glissando.model.fast_inference`), its FLOP count (`FlopCounterMode`), the compute floor
+- inference latency of the paper config at batch 1 (eager `torch.no_grad`,
+  `glissando.model.fast_inference` and, with onnxruntime installed, the exported graph in
+  onnxruntime with `glissando.export.onnx_session`'s options), each engine's ratio to the
+  sequential floor (target: within 1.3x), its FLOP count (`FlopCounterMode`), the compute floor
   FLOPs / matmul rate, the weight-streaming floor (weight bytes / bandwidth) and the sequential
   floor (convolution FLOPs / matmul rate + FC weight bytes / matrix-vector bandwidth: layers run
   one after another, and at batch 1 an FC layer can go no faster than its weights stream in);
@@ -26,6 +28,7 @@ The machine may be shared: every latency is reported as median and best of the r
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -36,6 +39,8 @@ from glissando.model import GlissandoConfig, GlissandoNet, fast_inference
 
 PAPER_SECONDS_PER_FRAME = 0.314
 PAPER_PARAMETERS = 67e6
+#: Target of every engine's batch-1 latency: within this factor of the sequential floor.
+FLOOR_TARGET = 1.3
 
 
 def timed(fn, repeats: int, warmup: int = 2) -> tuple[float, float]:
@@ -124,7 +129,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rows: list[tuple[str, str, str, str]] = []
-
+    load_at_start = os.getloadavg()[0]
     rate = matmul_rate(5)
     bandwidth = read_bandwidth(5)
     rows.append(("fp32 matmul rate (2048^3)", f"{rate / 1e9:.1f} GFLOP/s", "", ""))
@@ -192,8 +197,24 @@ def main() -> None:
     got = fast(image, K)
     max_diff = max((a - b).abs().max().item() for a, b in zip(reference, got) if a is not None)
     repeats = max(3, args.repeats // 3) if args.quick else args.repeats
-    for name, fn in (("eager no_grad", eager), ("fast_inference", lambda: fast(image, K))):
+    engines = [("eager no_grad", eager), ("fast_inference", lambda: fast(image, K))]
+    ort_diff = None
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        rows.append(("onnxruntime", "not installed: no onnxruntime row", "", ""))
+    else:
+        from glissando.export import export_onnx, onnx_session
+
+        session = onnx_session(export_onnx(model.without_encoder()), threads=args.threads)
+        feeds = {"image": image.numpy(), "K_crop": K.numpy()}
+        ort_points = session.run(None, feeds)[0]
+        ort_diff = float((torch.from_numpy(ort_points) - reference.points).abs().max())
+        engines.append(("onnxruntime", lambda: session.run(None, feeds)))
+    latencies = {}
+    for name, fn in engines:
         median, best = timed(fn, repeats)
+        latencies[name] = (median, best)
         rows.append(
             (
                 f"paper inference latency, {name} (median / best)",
@@ -203,7 +224,20 @@ def main() -> None:
                 f"compute floor, {median / floor:.1f}x max(floors); best {best / floor:.1f}x",
             )
         )
+    for name, (median, best) in latencies.items():
+        ratio = median / sequential_floor
+        met = "met" if ratio <= FLOOR_TARGET else "NOT met"
+        rows.append(
+            (
+                f"ratio to the floor, {name} (median / best)",
+                f"{ratio:.2f}x / {best / sequential_floor:.2f}x",
+                f"<= {FLOOR_TARGET}x sequential floor ({sequential_floor * 1e3:.1f} ms)",
+                f"{met} (median)",
+            )
+        )
     rows.append(("fast_inference max |difference|", f"{max_diff:.2e}", "1e-5", ""))
+    if ort_diff is not None:
+        rows.append(("onnxruntime points max |difference|", f"{ort_diff:.2e}", "1e-4", ""))
 
     if not args.quick:
         rates = {}
@@ -226,7 +260,10 @@ def main() -> None:
                 )
             )
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average "
+        f"{os.getloadavg()[0]:.2f} (start of the table's run: {load_at_start:.2f})"
+    )
     widths = [
         max(len(r[i]) for r in rows + [("figure", "measured", "anchor", "ratio")]) for i in range(4)
     ]

@@ -4,10 +4,11 @@ One 640x480 image, 1 or 16 objects (boxes), crop + network + outputs, for the pa
 (`GlissandoConfig.paper()`, ~67 M parameters) and the demo config, random weights (latency does
 not depend on them). Rows: eager `GlissandoNet`, eager `fast_inference(model)` (the model
 package's inference copy), onnxruntime (the exported graph; CPU execution provider) and
-onnxruntime on the int8 export (`glissando export --quantize int8`: int8 FC weights). Each cell
-is the median of repeated calls after warm-up, the four engines measured interleaved. Targets:
-onnxruntime >= 1.3x faster than plain eager, and int8 >= 1.8x faster than float32 onnxruntime,
-at 1 object.
+onnxruntime on the int8 exports (`glissando export --quantize int8`: dynamic int8 FC weights;
+with `--calibration`: static int8 convolutions and FC layers, calibrated here on 8 random crops,
+as latency does not depend on the calibrated ranges). Each cell is the median of repeated calls
+after warm-up, the five engines measured interleaved. Targets: onnxruntime >= 1.3x faster than
+plain eager, and int8 >= 1.8x faster than float32 onnxruntime, at 1 object.
 
 The int8 accuracy cost needs trained weights: with ``--checkpoint CKPT --data ROOT`` (a training
 checkpoint and its dataset; ``--split``, default the checkpoint's validation split) the
@@ -41,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from glissando.export import calibration_inputs, export_onnx, onnx_session
+from glissando.export import calibration_inputs, example_inputs, export_onnx, onnx_session
 from glissando.model import GlissandoConfig, GlissandoNet
 from glissando.predict import Predictor
 
@@ -161,6 +162,19 @@ def print_accuracy(result: dict) -> None:
     print()
 
 
+def matmul_rate(repeats: int = 5) -> float:
+    """Best float32 FLOP/s of a 2048 x 2048 x 2048 torch matmul (the machine's anchor, as in
+    benchmarks/bench_model.py), with the current torch threads."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * 2048**3 / best
+
+
 def _boxes(count: int, rng: np.random.Generator) -> np.ndarray:
     corners = rng.uniform([0, 0], [500, 340], size=(count, 2))
     sizes = rng.uniform(60, 140, size=(count, 1))
@@ -210,6 +224,10 @@ def main(argv=None) -> int:
     if args.skip_latency and args.checkpoint is None:
         parser.error("--skip-latency: needs --checkpoint and --data")
     torch.set_num_threads(args.threads)
+    print(
+        f"# machine: fp32 matmul rate {matmul_rate() / 1e9:.1f} GFLOP/s (2048^3, "
+        f"{args.threads} thread(s)), load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs"
+    )
     if args.checkpoint is None:
         print(
             "# int8 accuracy rows: need a trained checkpoint and its data "
@@ -241,8 +259,9 @@ def main(argv=None) -> int:
     )
     print()
     print("| config | objects | eager ms | eager fast_inference ms | onnxruntime ms "
-          "| ORT vs eager | target | ORT int8 ms | int8 vs ORT float32 | target |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---|---:|---:|---|")
+          "| ORT vs eager | target | ORT int8 ms | int8 vs ORT float32 | ORT int8 static ms "
+          "| static vs ORT float32 | target (faster int8) |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---|")
     results = []
     for name, config in configs:
         torch.manual_seed(0)
@@ -258,24 +277,38 @@ def main(argv=None) -> int:
             int8 = Predictor(
                 model, ort.meta, backend="onnxruntime", batch_size=16, session=int8_session
             )
+            calibration = [
+                tuple(x.numpy() for x in example_inputs(config, 1, seed=100 + k)) for k in range(8)
+            ]
+            static_bytes = export_onnx(
+                model, meta=ort.meta, quantize="int8", calibration=calibration
+            )
+            static = Predictor(
+                model,
+                ort.meta,
+                backend="onnxruntime",
+                batch_size=16,
+                session=onnx_session(static_bytes, threads=args.threads),
+            )
         for count in (1, 16):
             boxes = _boxes(count, rng)
             calls = [
                 lambda p=predictor, b=boxes: p.predict(image, K, boxes=b)
-                for predictor in (eager, fast, ort, int8)
+                for predictor in (eager, fast, ort, int8, static)
             ]
             cells = _median_latencies(calls, repeats, budget)
             speedup = cells[0] / cells[2]
             target = f">= {TARGET_SPEEDUP}x: {'met' if speedup >= TARGET_SPEEDUP else 'NOT met'}"
             target = target if count == 1 else "-"
-            int8_speedup = cells[2] / cells[3]
-            met = "met" if int8_speedup >= INT8_TARGET_SPEEDUP else "NOT met"
+            int8_speedup, static_speedup = cells[2] / cells[3], cells[2] / cells[4]
+            met = "met" if max(int8_speedup, static_speedup) >= INT8_TARGET_SPEEDUP else "NOT met"
             int8_target = f">= {INT8_TARGET_SPEEDUP}x: {met}" if count == 1 else "-"
             results.append((name, count, speedup))
             print(
                 f"| {name} | {count} | {1e3 * cells[0]:.1f} | {1e3 * cells[1]:.1f} | "
                 f"{1e3 * cells[2]:.1f} | {speedup:.2f}x | {target} | {1e3 * cells[3]:.1f} | "
-                f"{int8_speedup:.2f}x | {int8_target} |",
+                f"{int8_speedup:.2f}x | {1e3 * cells[4]:.1f} | {static_speedup:.2f}x | "
+                f"{int8_target} |",
                 flush=True,
             )
     print()

@@ -11,6 +11,7 @@ import torch
 pytest.importorskip("onnx", reason="ONNX export needs the [export] extra (onnx)")
 pytest.importorskip("onnxruntime", reason="ONNX tests need the [export] extra (onnxruntime)")
 
+from _synth_fixture import tiny_data_root
 from _tiny_model import perturbed_tiny_model
 from glissando.errors import UserError  # noqa: E402
 from glissando.export import ONNX_INPUTS, ONNX_OUTPUTS, export_onnx, onnx_session  # noqa: E402
@@ -399,3 +400,114 @@ def test_cli_export_quantize_int8(model, tmp_path, capsys):
     bad = ["export", str(tmp_path / "w"), "--format", "safetensors", "--quantize", "int8"]
     assert cli.main([*bad, "--out", str(tmp_path / "copy")]) == 2
     assert "--quantize: only for --format onnx" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------
+# static int8 (convolutions too)
+
+
+@pytest.fixture(scope="module")
+def static_int8_bytes(model, onnx_bytes) -> bytes:
+    from glissando.export import example_inputs, quantize_onnx_int8
+
+    calibration = [
+        tuple(x.numpy() for x in example_inputs(model.config, 1, seed=10 + k)) for k in range(8)
+    ]
+    return quantize_onnx_int8(onnx_bytes, calibration)
+
+
+def test_static_int8_quantizes_the_convolutions_and_fc_layers(model, onnx_bytes, static_int8_bytes):
+    import onnx
+    from onnx import TensorProto
+
+    from glissando.export import onnx_quantization
+
+    float_graph = onnx.load_from_string(onnx_bytes).graph
+    graph = onnx.load_from_string(static_int8_bytes).graph
+    int8_weights = {i.name for i in graph.initializer if i.data_type == TensorProto.INT8}
+    dequantized = {n.output[0] for n in graph.node if n.op_type == "DequantizeLinear"
+                   and n.input[0] in int8_weights}  # fmt: skip
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    # Every convolution reads int8 weights and a quantized activation ...
+    assert len(convs) == [n.op_type for n in float_graph.node].count("Conv") > 0
+    producers = {out: n for n in graph.node for out in n.output}
+    for conv in convs:
+        assert conv.input[1] in dequantized, conv.name
+        assert producers[conv.input[0]].op_type == "DequantizeLinear", conv.name
+    # ... and so does every FC layer; no float32 weight matrix is left.
+    constants = {i.name for i in graph.initializer}
+    float_matmuls = [n for n in graph.node if n.op_type == "MatMul" and n.input[1] in constants]
+    assert not float_matmuls
+    assert sum(n.op_type == "MatMul" and n.input[1] in dequantized for n in graph.node) > 0
+    assert len(static_int8_bytes) < 0.5 * len(onnx_bytes)
+    session = onnx_session(static_int8_bytes)
+    assert onnx_quantization(session) == "int8-static"
+    assert [i.name for i in session.get_inputs()] == list(ONNX_INPUTS)
+    assert [o.name for o in session.get_outputs()] == list(ONNX_OUTPUTS)
+
+
+def test_static_int8_outputs_follow_the_float32_model(model, onnx_bytes, static_int8_bytes):
+    # As test_int8_outputs_follow_the_float32_model; the activations of these crops lie within
+    # the calibrated ranges (same distribution), so the error stays a few per cent.
+    float_session, session = onnx_session(onnx_bytes), onnx_session(static_int8_bytes)
+    image, K = _random_inputs(model.config, 4, seed=3)
+    other_image, _ = _random_inputs(model.config, 4, seed=4)
+    expected = float_session.run(None, {"image": image.numpy(), "K_crop": K.numpy()})
+    got = session.run(None, {"image": image.numpy(), "K_crop": K.numpy()})
+    other = float_session.run(None, {"image": other_image.numpy(), "K_crop": K.numpy()})
+    for name, e, g in zip(ONNX_OUTPUTS, expected, got):
+        assert g.shape == e.shape and np.isfinite(g).all(), name
+    for index, scale in ((0, np.ptp(expected[0])), (2, np.abs(expected[2]).mean())):
+        error = np.abs(expected[index] - got[index]).mean()
+        assert 0 < error < 0.05 * scale, (ONNX_OUTPUTS[index], error, scale)
+    assert np.abs(expected[0] - got[0]).mean() < np.abs(expected[0] - other[0]).mean()
+    path_bytes = static_int8_bytes
+    predictor = Predictor(None, session=onnx_session(path_bytes), backend="onnxruntime",
+                          config=model.config)  # fmt: skip
+    crops = predictor.run_crops(image.numpy(), K.numpy())
+    np.testing.assert_allclose(crops["points"], got[0], rtol=0, atol=1e-6)
+
+
+def test_static_int8_rejects_bad_calibration(onnx_bytes):
+    from glissando.export import quantize_onnx_int8
+
+    with pytest.raises(UserError, match="calibration set is empty"):
+        quantize_onnx_int8(onnx_bytes, [])
+    with pytest.raises(UserError, match="expected 2 arrays"):
+        quantize_onnx_int8(onnx_bytes, [(np.zeros((1, 3, 8, 8), np.float32),)])
+    with pytest.raises(UserError, match="only for quantize='int8'"):
+        export_onnx(perturbed_tiny_model(), None, calibration=[()])
+
+
+tiny_data = pytest.fixture(scope="module")(tiny_data_root)
+
+
+@pytest.mark.slow
+def test_cli_export_static_int8(model, tiny_data, tmp_path, capsys):
+    from glissando import cli
+    from glissando.export import onnx_quantization
+
+    save_pretrained(model, tmp_path / "w", CATEGORIES)
+    out = tmp_path / "m.int8.onnx"
+    args = ["export", str(tmp_path / "w"), "--format", "onnx", "--quantize", "int8"]
+    calibration = ["--calibration", str(tiny_data), "--calibration-split", "camera_train"]
+    assert cli.main([*args, *calibration, "--calibration-samples", "5", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "calibration: 5 crops of" in printed and "static int8 conv + FC" in printed
+    assert onnx_quantization(onnx_session(out)) == "int8-static"
+    predictor = Predictor.from_pretrained(out)
+    image = (np.random.default_rng(1).uniform(0, 255, size=(120, 160, 3))).astype(np.uint8)
+    (result,) = predictor.predict(image, [150.0, 150.0, 80.0, 60.0], boxes=[[20, 20, 70, 90]])
+    assert np.isfinite(result.points_canonical).all()
+    for bad, message in (
+        (["--calibration", str(tiny_data)], "go together"),
+        (["--calibration-split", "camera_train"], "go together"),
+        ([*calibration, "--calibration-samples", "0"], "--calibration-samples: expected >= 1"),
+        (["--calibration", str(tmp_path / "absent"), "--calibration-split", "x"], "not found"),
+    ):
+        assert cli.main([*args, *bad, "--out", str(tmp_path / "bad.onnx")]) == 2, bad
+        assert message in capsys.readouterr().err, bad
+    plain = ["export", str(tmp_path / "w"), "--format", "onnx", *calibration]
+    assert cli.main([*plain, "--out", str(tmp_path / "bad.onnx")]) == 2
+    assert "--calibration: only with --quantize int8" in capsys.readouterr().err
+    assert not (tmp_path / "bad.onnx").exists()

@@ -3,7 +3,9 @@
 - ``--format safetensors --out DIR``: ``DIR/model.safetensors`` + ``DIR/config.json`` (no pickle).
 - ``--format onnx --out model.onnx``: the inference graph (crop + ``K_crop`` -> points, quaternion
   xyzw, translation m, scale m) with a dynamic batch axis, checked against PyTorch after export;
-  ``--quantize int8`` stores its fully connected layers as int8 (onnxruntime dynamic quantization).
+  ``--quantize int8`` stores its fully connected layers as int8 (onnxruntime dynamic quantization);
+  with ``--calibration ROOT --calibration-split SPLIT`` also its convolutions (static
+  quantization, activation ranges from crops of that dataset split: faster on CPU).
 See docs/inference.md.
 """
 
@@ -52,6 +54,30 @@ def register(subparsers) -> None:
         "faster on CPU at batch 1, slightly less accurate: docs/inference.md)",
     )
     parser.add_argument(
+        "--calibration",
+        type=Path,
+        metavar="ROOT",
+        help="with --quantize int8: static int8 quantization of the convolutions and the FC "
+        "layers, activation ranges calibrated on crops of this dataset root (faster than the "
+        "dynamic default; needs --calibration-split)",
+    )
+    parser.add_argument(
+        "--calibration-split", metavar="SPLIT", help="split of --calibration (e.g. camera_train)"
+    )
+    parser.add_argument(
+        "--calibration-dataset",
+        default="nocs",
+        metavar="NAME",
+        help="dataset format of --calibration: nocs (default), pix3d or objectron",
+    )
+    parser.add_argument(
+        "--calibration-samples",
+        type=int,
+        default=128,
+        metavar="N",
+        help="crops drawn (seeded) from the calibration split (default 128)",
+    )
+    parser.add_argument(
         "--no-verify", action="store_true", help="skip the ONNX vs PyTorch check after export"
     )
     parser.set_defaults(func=run)
@@ -63,6 +89,12 @@ def run(args: argparse.Namespace) -> int:
     model, meta = load_model(args.model)
     if args.quantize is not None and args.format != "onnx":
         raise UserError("--quantize: only for --format onnx")
+    if args.calibration is not None and args.quantize is None:
+        raise UserError("--calibration: only with --quantize int8")
+    if (args.calibration is None) != (args.calibration_split is None):
+        raise UserError("--calibration and --calibration-split go together")
+    if args.calibration_samples < 1:
+        raise UserError(f"--calibration-samples: expected >= 1, got {args.calibration_samples}")
     if args.format == "safetensors":
         if args.out.suffix == ".onnx" or args.out.is_file():
             raise UserError(f"--out: {args.out} must be a folder for --format safetensors")
@@ -75,12 +107,15 @@ def run(args: argparse.Namespace) -> int:
     if args.out.suffix != ".onnx":
         raise UserError(f"--out: {args.out} must be a .onnx file for --format onnx")
     output_file(args.out, "--out")
+    calibration = None
+    if args.calibration is not None:
+        calibration = _calibration_inputs(model.config, args)
     data = export_onnx(model, None, meta=meta, opset=args.opset, dynamo=args.dynamo)
     quantized = None
     if args.quantize == "int8":
         from glissando.export import quantize_onnx_int8
 
-        quantized = quantize_onnx_int8(data)
+        quantized = quantize_onnx_int8(data, calibration)
     if not args.no_verify:
         # The float32 graph against PyTorch (an export bug gives errors of order 1) ...
         worst = verify_onnx(model, data)
@@ -101,6 +136,30 @@ def run(args: argparse.Namespace) -> int:
             )
     final = quantized if quantized is not None else data
     atomic_write_bytes(args.out, final)  # never a half-written model under the final name
-    label = ", int8 FC weights" if quantized is not None else ""
+    label = ""
+    if quantized is not None:
+        label = ", int8 FC weights" if calibration is None else ", static int8 conv + FC"
     print(f"wrote {args.out} ({len(final) / 1e6:.1f} MB, opset {args.opset}{label})")
     return 0
+
+
+def _calibration_inputs(config, args: argparse.Namespace) -> list[tuple]:
+    """The static int8 calibration crops of ``--calibration`` (the model's crop size and input
+    convention; no shapes read)."""
+    from glissando.data.registry import DatasetOptions, build_dataset
+    from glissando.export import calibration_inputs
+
+    options = DatasetOptions(
+        image_size=tuple(config.image_size),
+        num_points=0,
+        mask_background=bool(config.input_masked),
+    )
+    dataset = build_dataset(
+        args.calibration_dataset, args.calibration, args.calibration_split, options
+    )
+    inputs = calibration_inputs(config, dataset, args.calibration_samples)
+    print(
+        f"calibration: {len(inputs)} crops of {args.calibration} ({args.calibration_dataset}, "
+        f"{args.calibration_split})"
+    )
+    return inputs
