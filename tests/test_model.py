@@ -722,6 +722,40 @@ def test_fast_inference_matches_the_model(name, tiny):
     assert model.point_encoder is not None
 
 
+@pytest.mark.parametrize("frozen", [True, False])
+def test_fast_inference_frozen_graph_serves_every_batch_size(tiny, frozen):
+    # The first call traces (at batch 1); later calls of other sizes run the frozen graph.
+    torch.manual_seed(0)
+    # Groups of >= 4 channels keep float32 rounding of the layouts far inside 1e-5
+    # (tests/_tiny_model.py); the category head adds an output to carry through the graph.
+    config = tiny.replace(num_categories=3, gn_min_group_channels=4)
+    model = GlissandoNet(config).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.dim() == 1:
+                p.add_(0.1 * torch.randn_like(p))
+    fast = fast_inference(model, frozen=frozen)
+    assert fast.frozen is frozen
+    for b, seed in ((1, 0), (1, 1), (4, 2), (2, 3)):
+        batch = make_batch(config, b=b, seed=seed)
+        with torch.no_grad():
+            ref = model(batch["image"], batch["K_crop"])
+        got = fast(batch["image"], batch["K_crop"])
+        assert isinstance(got, GlissandoOutput)
+        for name, a, c in zip(GlissandoOutput._fields, ref, got):
+            if a is None:
+                assert c is None, name
+            else:
+                assert c.shape == a.shape, name
+                torch.testing.assert_close(c, a, rtol=1e-5, atol=1e-5, msg=name)
+    # One frozen TorchScript graph (for this device and dtype), or none at all.
+    graphs = [g for g, _ in fast._graphs.values()]
+    assert len(graphs) == int(frozen)
+    assert all(isinstance(g, torch.jit.ScriptModule) for g in graphs)
+    with pytest.raises(ValueError, match="image must be"):
+        fast(torch.rand(1, 3, 8, 8), batch["K_crop"][:1])
+
+
 def test_category_head_and_batch_norm_option(tiny):
     """``num_categories`` adds logits from the pooled bottleneck; ``image_norm="batch"`` puts
     BatchNorm in the U-Net only; both are off by default and validated."""
