@@ -428,10 +428,17 @@ def test_static_int8_quantizes_the_convolutions_and_fc_layers(model, onnx_bytes,
     dequantized = {n.output[0] for n in graph.node if n.op_type == "DequantizeLinear"
                    and n.input[0] in int8_weights}  # fmt: skip
     convs = [n for n in graph.node if n.op_type == "Conv"]
-    # Every convolution reads int8 weights and a quantized activation ...
     assert len(convs) == [n.op_type for n in float_graph.node].count("Conv") > 0
+    # Every convolution of >= 8 input channels reads int8 weights and a quantized activation
+    # (narrower ones, the stem's 3 channels for the paper config, stay float32) ...
     producers = {out: n for n in graph.node for out in n.output}
+    float_weights = {i.name: i for i in graph.initializer if i.data_type == TensorProto.FLOAT}
+    narrow = [n for n in convs if n.input[1] in float_weights]
+    assert all(float_weights[n.input[1]].dims[1] < 8 for n in narrow)
+    assert 0 < len(narrow) < len(convs)
     for conv in convs:
+        if conv in narrow:
+            continue
         assert conv.input[1] in dequantized, conv.name
         assert producers[conv.input[0]].op_type == "DequantizeLinear", conv.name
     # ... and so does every FC layer; no float32 weight matrix is left.

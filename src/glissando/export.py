@@ -252,7 +252,8 @@ def quantize_onnx_int8(model_bytes: bytes, calibration=None) -> bytes:
     layers (QDQ format; ``QLinearConv`` / ``QLinearMatMul`` once onnxruntime fuses it): int8
     weights per output channel, uint8 activations with fixed scales set by the min / max that
     each layer's input takes over the calibration crops (``CalibrationMethod.MinMax``).
-    Normalisation, transposed convolutions and the pose decoding stay float32.
+    Normalisation, transposed convolutions, convolutions of fewer than 8 input channels (the
+    stem: no faster as int8) and the pose decoding stay float32.
 
     The metadata is kept and :data:`ONNX_QUANTIZATION_KEY` set to ``"int8"`` (dynamic) or
     ``"int8-static"``.
@@ -286,6 +287,14 @@ def quantize_onnx_int8(model_bytes: bytes, calibration=None) -> bytes:
     if not fc_layers:
         raise UserError("int8 quantization: the graph has no fully connected layer to quantize")
     names = [i.name for i in proto.graph.input]
+    # The stem's convolution (3 input channels) runs slower as int8 than in float32 (0.6 vs
+    # 0.4 ms for the paper config): too few channels for the integer kernels' blocking.
+    weights = {init.name: init for init in proto.graph.initializer}
+    narrow_convs = [
+        n.name
+        for n in proto.graph.node
+        if n.op_type == "Conv" and n.input[1] in weights and weights[n.input[1]].dims[1] < 8
+    ]
     if calibration is not None:
         calibration = list(calibration)
         if not calibration:
@@ -334,6 +343,7 @@ def quantize_onnx_int8(model_bytes: bytes, calibration=None) -> bytes:
                     activation_type=QuantType.QUInt8,
                     weight_type=QuantType.QInt8,
                     calibrate_method=CalibrationMethod.MinMax,
+                    nodes_to_exclude=narrow_convs,
                     extra_options={"MatMulConstBOnly": True},
                 )
         finally:
