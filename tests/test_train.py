@@ -155,10 +155,15 @@ def test_corrupted_png_is_skipped_and_counted(tiny_data, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("checks", ["auto", "never"])
 def test_non_finite_loss_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(
-    tiny_data, tmp_path, monkeypatch
+    tiny_data, tmp_path, monkeypatch, checks
 ):
+    # "auto" on CPU: the step reads its loss; "never" (as on an accelerator): the first
+    # non-finite step is recorded on the device and read at the next logging step.
     import glissando.losses as losses
+
+    monkeypatch.setenv("GLISSANDO_VALUE_CHECKS", checks)
 
     real = losses.glissando_loss
     calls = {"n": 0}

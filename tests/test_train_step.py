@@ -301,3 +301,77 @@ def test_value_checks_still_reject_bad_values_on_cpu():
     output = _random_output(2, config.num_points, seed=3, dtype=torch.float32)
     with pytest.raises(ValueError, match=r"non-finite"):
         glissando_loss(output, {**batch, "points": nan_points}, LossConfig(shape="chamfer"))
+
+
+def _lightning_module(config: GlissandoConfig, loss_config: LossConfig):
+    import dataclasses
+
+    return GlissandoLightningModule(
+        model=config.to_dict(), categories=[], train={"loss": dataclasses.asdict(loss_config)}
+    ).train()
+
+
+# Called without a Trainer, self.log() warns and logs nothing (the Trainer's logging reads the
+# values every log_every_n_steps steps, outside the step).
+NO_TRAINER_LOG = "ignore:You are trying to `self.log\\(\\)`:UserWarning"
+
+
+@pytest.mark.filterwarnings(NO_TRAINER_LOG)
+@pytest.mark.parametrize("shape", ["emd", "chamfer"])
+def test_the_whole_lightning_training_step_has_no_host_sync(shape, monkeypatch):
+    # training_step itself (forward, loss, the non-finite check, the logging calls) and the
+    # backward, as a GPU would run them (value checks off), for two steps.
+    torch.manual_seed(0)
+    config = GlissandoConfig.tiny()
+    module = _lightning_module(config, LossConfig(shape=shape, emd_cpu_path="torch"))
+    batch = _training_batch(config, b=3)
+    with value_checks("never"), forbid_host_sync() as guard:
+        solver = emd_module.emd_assignment
+
+        def assignment_allowed_to_sync(*args, **kwargs):
+            with guard.allow():
+                return solver(*args, **kwargs)
+
+        monkeypatch.setattr(emd_module, "emd_assignment", assignment_allowed_to_sync)
+        for step in range(2):
+            loss = module.training_step(batch, step)
+            loss.backward()
+    assert bool(torch.isfinite(loss))
+    module.check_non_finite_losses()  # nothing recorded: no error
+
+
+@pytest.mark.filterwarnings(NO_TRAINER_LOG)
+def test_a_non_finite_loss_is_reported_after_a_sync_free_step(monkeypatch):
+    # With the value checks off (an accelerator), a non-finite loss does not stop the step
+    # (that would read the loss on the host); the first one is recorded on the device and
+    # check_non_finite_losses (every log_every_n_steps steps) names it.
+    torch.manual_seed(0)
+    config = GlissandoConfig.tiny()
+    module = _lightning_module(config, LossConfig(shape="chamfer"))
+    batch = _training_batch(config, b=2)
+    real = losses.glissando_loss
+    calls = {"n": 0}
+
+    def poisoned(output, batch, loss_config):
+        terms = real(output, batch, loss_config)
+        calls["n"] += 1
+        if calls["n"] in (2, 3):  # batches 1 and 2: only the first is reported
+            terms["pose"] = terms["pose"] * float("nan")
+            terms["loss"] = terms["loss"] + terms["pose"]
+        return terms
+
+    monkeypatch.setattr(losses, "glissando_loss", poisoned)
+    with value_checks("never"), forbid_host_sync():
+        for batch_idx in range(4):
+            module.training_step(batch, batch_idx)
+    with pytest.raises(Exception, match=r"non-finite training loss at step 0 \(epoch 0, batch 1\)"):
+        module.check_non_finite_losses()
+    try:
+        module.check_non_finite_losses()
+    except Exception as err:
+        assert "pose=nan" in str(err) and "last good checkpoint" in str(err)
+        assert "GLISSANDO_VALUE_CHECKS=always" in str(err)
+    # With the checks on (CPU, "auto"), the step itself stops at once.
+    calls["n"] = 1
+    with pytest.raises(Exception, match=r"non-finite training loss at step 0 \(epoch 0, batch 7\)"):
+        module.training_step(batch, 7)

@@ -76,6 +76,10 @@ class GlissandoLightningModule(pl.LightningModule):
         self.epoch_batches = 0
         self.resume_position = None
         self._rng_to_restore = None
+        # The deferred non-finite loss check (accelerators): see _note_non_finite.
+        self._non_finite_where: torch.Tensor | None = None
+        self._non_finite_values: torch.Tensor | None = None
+        self._non_finite_names: list[str] = []
 
     # -- steps ----------------------------------------------------------------------------
     def forward(self, batch: Mapping, training: bool):
@@ -136,14 +140,14 @@ class GlissandoLightningModule(pl.LightningModule):
         output = self(batch, training=True)
         terms = losses.glissando_loss(output, batch, self.loss_config)
         loss = terms["loss"]
-        if not torch.isfinite(loss):
-            values = ", ".join(f"{k}={float(v.detach()):.6g}" for k, v in terms.items())
-            raise NonFiniteLossError(
-                f"non-finite training loss at step {self.global_step} (epoch "
-                f"{self.current_epoch}, batch {batch_idx}): {values}. Training stopped; the "
-                "last good checkpoint is kept (lower optim.lr, set "
-                "trainer.gradient_clip_val, or check the data)."
-            )
+        if ops.value_checks_enabled(loss):
+            # Free for CPU tensors (and asked for with GLISSANDO_VALUE_CHECKS=always).
+            if not torch.isfinite(loss):
+                values = {k: float(v.detach()) for k, v in terms.items()}
+                where = (self.global_step, self.current_epoch, batch_idx)
+                raise NonFiniteLossError(self._non_finite_message(where, values))
+        else:
+            self._note_non_finite(terms, batch_idx)
         batch_size = int(batch["image"].shape[0])
         self.log_dict(
             {f"train/{k}": v.detach() for k, v in terms.items()},
@@ -155,6 +159,60 @@ class GlissandoLightningModule(pl.LightningModule):
         )
         self.log("train/skipped_samples", float(self.skipped_samples), batch_size=batch_size)
         return loss
+
+    # -- non-finite losses ---------------------------------------------------------------
+    # On an accelerator reading the loss every step would be a host synchronisation: the first
+    # non-finite step (its step, epoch, batch and loss terms) is recorded on the device with
+    # branch-free ops and read every trainer.log_every_n_steps steps (when logging reads the
+    # values anyway) and at the end of each epoch. Its weights are then not finite, and
+    # StepCheckpoint refuses to write them over the last good checkpoint.
+
+    def _note_non_finite(self, terms: Mapping[str, torch.Tensor], batch_idx: int) -> None:
+        loss = terms["loss"].detach()
+        values = torch.stack([v.detach().float().reshape(()) for v in terms.values()])
+        if self._non_finite_where is None:
+            self._non_finite_names = list(terms)
+            self._non_finite_where = loss.new_full((3,), -1, dtype=torch.int64)
+            self._non_finite_values = torch.zeros_like(values)
+        first = ~torch.isfinite(loss) & (self._non_finite_where[0] < 0)
+        where = loss.new_tensor(
+            [self.global_step, self.current_epoch, batch_idx], dtype=torch.int64
+        )
+        self._non_finite_where = torch.where(first, where, self._non_finite_where)
+        self._non_finite_values = torch.where(first, values, self._non_finite_values)
+
+    def check_non_finite_losses(self) -> None:
+        """Raise `NonFiniteLossError` if a step recorded by the deferred check (accelerators)
+        had a non-finite loss (a host synchronisation: call it every few steps)."""
+        if self._non_finite_where is None:
+            return
+        where = [int(v) for v in self._non_finite_where.cpu()]
+        if where[0] < 0:
+            return
+        values = dict(zip(self._non_finite_names, self._non_finite_values.cpu().tolist()))
+        raise NonFiniteLossError(
+            self._non_finite_message(where, values)
+            + f" (found at step {self.global_step}: on an accelerator the loss is read every "
+            "trainer.log_every_n_steps steps; GLISSANDO_VALUE_CHECKS=always reads it every step)"
+        )
+
+    def _non_finite_message(self, where, values: Mapping[str, float]) -> str:
+        step, epoch, batch_idx = where
+        terms = ", ".join(f"{k}={v:.6g}" for k, v in values.items())
+        return (
+            f"non-finite training loss at step {step} (epoch {epoch}, batch {batch_idx}): "
+            f"{terms}. Training stopped; the last good checkpoint is kept (lower optim.lr, "
+            "set trainer.gradient_clip_val, or check the data)."
+        )
+
+    def on_train_batch_end(self, outputs, batch, batch_idx):
+        trainer = self._trainer
+        every = 1 if trainer is None else max(1, int(trainer.log_every_n_steps))
+        if self.global_step % every == 0:
+            self.check_non_finite_losses()
+
+    def on_train_epoch_end(self):
+        self.check_non_finite_losses()
 
     def on_before_optimizer_step(self, optimizer):
         norms = [p.grad.detach().norm(2) for p in self.parameters() if p.grad is not None]
