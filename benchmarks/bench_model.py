@@ -6,7 +6,8 @@ Measured in one run:
   (summing a 256 MiB tensor) and the bandwidth of a batch-1 fully connected layer (a
   matrix-vector product over 256 MB of weights, what the point decoder does per frame);
 - inference latency of the paper config at batch 1 (eager `torch.no_grad`,
-  `glissando.model.fast_inference` and, with onnxruntime installed, the exported graph in
+  `glissando.model.fast_inference` without and with its frozen TorchScript graph (the default)
+  and, with onnxruntime installed, the exported graph in
   onnxruntime with `glissando.export.onnx_session`'s options), each engine's ratio to the
   sequential floor (target: within 1.3x), its FLOP count (`FlopCounterMode`), the compute floor
   FLOPs / matmul rate, the weight-streaming floor (weight bytes / bandwidth) and the sequential
@@ -197,7 +198,12 @@ def main() -> None:
     got = fast(image, K)
     max_diff = max((a - b).abs().max().item() for a, b in zip(reference, got) if a is not None)
     repeats = max(3, args.repeats // 3) if args.quick else args.repeats
-    engines = [("eager no_grad", eager), ("fast_inference", lambda: fast(image, K))]
+    plain = fast_inference(model, frozen=False)
+    engines = [
+        ("eager no_grad", eager),
+        ("fast_inference(frozen=False)", lambda: plain(image, K)),
+        ("fast_inference", lambda: fast(image, K)),
+    ]
     ort_diff = None
     try:
         import onnxruntime  # noqa: F401
