@@ -104,9 +104,16 @@ def test_int8_accuracy_rows_come_from_the_int8_file(tiny_data, tmp_path, capsys)
     assert ops & {"MatMulInteger", "DynamicQuantizeMatMul"}
     assert "MatMulInteger" not in {n.op_type for n in onnx.load(float_file).graph.node}
     assert engines["int8"]["bytes"] < 0.8 * engines["float32"]["bytes"]
+    # The static file quantizes the convolutions too (QDQ: int8 weights behind DequantizeLinear).
+    static = onnx.load(engines["int8-static"]["file"]).graph
+    int8_weights = {i.name for i in static.initializer if i.data_type == onnx.TensorProto.INT8}
+    dequantized = {n.output[0] for n in static.node
+                   if n.op_type == "DequantizeLinear" and n.input[0] in int8_weights}  # fmt: skip
+    assert any(n.op_type == "Conv" and n.input[1] in dequantized for n in static.node)
+    assert engines["int8-static"]["bytes"] < engines["int8"]["bytes"]
 
     # Each row is its own file's accuracy, computed independently here.
-    for name in ("float32", "int8"):
+    for name in ("float32", "int8", "int8-static"):
         expected = _independent_overall(engines[name]["file"], dataset)
         overall = engines[name]["overall"]
         assert overall["count"] == len(dataset)
@@ -116,9 +123,17 @@ def test_int8_accuracy_rows_come_from_the_int8_file(tiny_data, tmp_path, capsys)
     torch_chamfer = engines["torch"]["overall"]["chamfer_x1000"]
     assert engines["float32"]["overall"]["chamfer_x1000"] == pytest.approx(torch_chamfer, rel=1e-4)
     int8_chamfer = engines["int8"]["overall"]["chamfer_x1000"]
-    assert abs(int8_chamfer - torch_chamfer) > 1e-5 * torch_chamfer
+    static_chamfer = engines["int8-static"]["overall"]["chamfer_x1000"]
+    for chamfer in (int8_chamfer, static_chamfer):
+        assert abs(chamfer - torch_chamfer) > 1e-5 * torch_chamfer
 
     bench.print_accuracy(result)
-    printed = capsys.readouterr().out
-    assert f"{int8_chamfer:.3f}" in printed and "| onnxruntime int8 |" in printed
-    assert "| int8 - float32 |" in printed
+    printed = capsys.readouterr().out.splitlines()
+    rows = {line.split(" | ")[0].strip("| "): line for line in printed if line.startswith("| ")}
+    assert f"| {int8_chamfer:.3f} |" in rows["onnxruntime int8 (dynamic, FC)"]
+    assert f"| {static_chamfer:.3f} |" in rows["onnxruntime int8 static (conv + FC)"]
+    delta = (
+        engines["int8"]["overall"]["chamfer_x1000"] - engines["float32"]["overall"]["chamfer_x1000"]
+    )
+    assert f"| {delta:+.3f} |" in rows["int8 - float32"]
+    assert "int8-static - float32" in rows
