@@ -26,9 +26,11 @@ quantization to the fully connected layers (every ``MatMul`` with a constant wei
 decoder, the feature transforms' and the pose heads' FC layers, ~88% of the paper config's
 inference weights): weights stored as int8 per output channel, activations quantized per call;
 convolutions stay float32. At batch 1 those layers are bound by the speed weights stream from
-memory, which int8 cuts by 4x. The metadata then also holds :data:`ONNX_QUANTIZATION_KEY`; the
-inputs and outputs are unchanged, so the Predictor loads the file like any other. Accuracy cost:
-docs/results.md.
+memory, which int8 cuts by 4x. With ``calibration`` crops (``--calibration ROOT
+--calibration-split SPLIT``) it applies static quantization to the convolutions too, whose
+float32 time caps what FC-only quantization can gain (:func:`quantize_onnx_int8`). The metadata
+then also holds :data:`ONNX_QUANTIZATION_KEY`; the inputs and outputs are unchanged, so the
+Predictor loads the file like any other. Speed and accuracy cost: docs/results.md.
 
 Two exporters exist in torch: the TorchScript-based one (``dynamo=False``, deprecated but
 complete) and the ``torch.export``-based one (``dynamo=True``, needs the ``onnxscript`` package).
@@ -428,7 +430,8 @@ def _metadata(proto) -> dict[str, str]:
 
 
 def onnx_quantization(session) -> str | None:
-    """The weight quantization of a loaded model (``"int8"``), or None for float32."""
+    """The quantization of a loaded model (``"int8"``: dynamic, FC layers; ``"int8-static"``:
+    convolutions and FC layers), or None for float32."""
     return session.get_modelmeta().custom_metadata_map.get(ONNX_QUANTIZATION_KEY)
 
 

@@ -51,7 +51,8 @@ def register(subparsers) -> None:
         choices=("int8",),
         default=None,
         help="ONNX only: int8 dynamic quantization of the fully connected layers (onnxruntime; "
-        "faster on CPU at batch 1, slightly less accurate: docs/inference.md)",
+        "faster on CPU at batch 1, slightly less accurate: docs/inference.md); with "
+        "--calibration also the convolutions (static quantization, faster still)",
     )
     parser.add_argument(
         "--calibration",
