@@ -349,7 +349,12 @@ def test_int8_outputs_follow_the_float32_model(model, onnx_bytes, int8_bytes):
     # large in absolute terms (the accuracy cost on a trained model: benchmarks/bench_predict.py);
     # still, int8 outputs must be far nearer the float32 outputs for the same crops than the
     # float32 outputs of other crops are, and differ from them (quantized for real).
-    float_session, session = onnx_session(onnx_bytes), onnx_session(int8_bytes)
+    _assert_quantized_outputs_follow(model, onnx_bytes, int8_bytes)
+
+
+def _assert_quantized_outputs_follow(model, onnx_bytes, quantized_bytes):
+    """The quantized model's outputs against the float32 model's on the same random crops."""
+    float_session, session = onnx_session(onnx_bytes), onnx_session(quantized_bytes)
     image, K = _random_inputs(model.config, 4, seed=3)
     other_image, _ = _random_inputs(model.config, 4, seed=4)
     expected = float_session.run(None, {"image": image.numpy(), "K_crop": K.numpy()})
@@ -363,8 +368,8 @@ def test_int8_outputs_follow_the_float32_model(model, onnx_bytes, int8_bytes):
     for index, scale in ((0, np.ptp(expected[0])), (2, np.abs(expected[2]).mean())):
         error = np.abs(expected[index] - got[index]).mean()
         assert 0 < error < 0.05 * scale, (ONNX_OUTPUTS[index], error, scale)
-    error = np.abs(expected[0] - got[0]).mean()
-    assert error < np.abs(expected[0] - other[0]).mean()
+    assert np.abs(expected[0] - got[0]).mean() < np.abs(expected[0] - other[0]).mean()
+    return image, K, got
 
 
 def test_predictor_loads_the_int8_model_like_any_other(model, int8_bytes, tmp_path):
@@ -456,18 +461,7 @@ def test_static_int8_quantizes_the_convolutions_and_fc_layers(model, onnx_bytes,
 def test_static_int8_outputs_follow_the_float32_model(model, onnx_bytes, static_int8_bytes):
     # As test_int8_outputs_follow_the_float32_model; the activations of these crops lie within
     # the calibrated ranges (same distribution), so the error stays a few per cent.
-    float_session, session = onnx_session(onnx_bytes), onnx_session(static_int8_bytes)
-    image, K = _random_inputs(model.config, 4, seed=3)
-    other_image, _ = _random_inputs(model.config, 4, seed=4)
-    expected = float_session.run(None, {"image": image.numpy(), "K_crop": K.numpy()})
-    got = session.run(None, {"image": image.numpy(), "K_crop": K.numpy()})
-    other = float_session.run(None, {"image": other_image.numpy(), "K_crop": K.numpy()})
-    for name, e, g in zip(ONNX_OUTPUTS, expected, got):
-        assert g.shape == e.shape and np.isfinite(g).all(), name
-    for index, scale in ((0, np.ptp(expected[0])), (2, np.abs(expected[2]).mean())):
-        error = np.abs(expected[index] - got[index]).mean()
-        assert 0 < error < 0.05 * scale, (ONNX_OUTPUTS[index], error, scale)
-    assert np.abs(expected[0] - got[0]).mean() < np.abs(expected[0] - other[0]).mean()
+    image, K, got = _assert_quantized_outputs_follow(model, onnx_bytes, static_int8_bytes)
     path_bytes = static_int8_bytes
     predictor = Predictor(None, session=onnx_session(path_bytes), backend="onnxruntime",
                           config=model.config)  # fmt: skip

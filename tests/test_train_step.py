@@ -4,6 +4,7 @@ synchronisation in the model's forward, the losses and the backward pass."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 from pathlib import Path
 
@@ -189,9 +190,10 @@ def test_paper_training_step_under_bf16_mixed(monkeypatch):
 # no host synchronisation
 
 
-def _assert_step_has_no_host_sync(model, batch, loss_config, monkeypatch):
-    """Forward, loss and backward under the guard, with the value checks as on a GPU; only the
-    EMD assignment solver (iterative, stops on the data: it syncs by design) may sync."""
+@contextlib.contextmanager
+def sync_free_except_emd(monkeypatch):
+    """Value checks as on a GPU and every host sync an error, except inside the EMD assignment
+    solver (iterative, it stops on the data: it syncs by design)."""
     with value_checks("never"), forbid_host_sync() as guard:
         solver = emd_module.emd_assignment
 
@@ -200,6 +202,13 @@ def _assert_step_has_no_host_sync(model, batch, loss_config, monkeypatch):
                 return solver(*args, **kwargs)
 
         monkeypatch.setattr(emd_module, "emd_assignment", assignment_allowed_to_sync)
+        yield guard
+
+
+def _assert_step_has_no_host_sync(model, batch, loss_config, monkeypatch):
+    """Forward, loss and backward under the guard, with the value checks as on a GPU; only the
+    EMD assignment solver (iterative, stops on the data: it syncs by design) may sync."""
+    with sync_free_except_emd(monkeypatch):
         output = training_forward(model, batch)
         terms = glissando_loss(output, batch, loss_config)
         terms["loss"].backward()
@@ -325,14 +334,7 @@ def test_the_whole_lightning_training_step_has_no_host_sync(shape, monkeypatch):
     config = GlissandoConfig.tiny()
     module = _lightning_module(config, LossConfig(shape=shape, emd_cpu_path="torch"))
     batch = _training_batch(config, b=3)
-    with value_checks("never"), forbid_host_sync() as guard:
-        solver = emd_module.emd_assignment
-
-        def assignment_allowed_to_sync(*args, **kwargs):
-            with guard.allow():
-                return solver(*args, **kwargs)
-
-        monkeypatch.setattr(emd_module, "emd_assignment", assignment_allowed_to_sync)
+    with sync_free_except_emd(monkeypatch):
         for step in range(2):
             loss = module.training_step(batch, step)
             loss.backward()

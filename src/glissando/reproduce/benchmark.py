@@ -27,6 +27,16 @@ BENCHMARK_DATA: Mapping[str, Any] = DEMO_DATA
 BASE_CONFIG = "reproduce/base.yaml"
 TRAIN_SPLIT = "camera_train"
 TEST_SPLIT = "camera_test"  # held-out instances
+#: The test metrics a record keeps (``glissando.evaluate.OBJECT_METRICS`` names).
+RECORD_METRICS = (
+    "chamfer_x1000",
+    "acc_10deg10cm",
+    "app_0.2",
+    "app_0.5",
+    "rot_err_deg",
+    "trans_err_cm",
+    "scale_err_pct",
+)
 
 
 @dataclasses.dataclass(frozen=True)

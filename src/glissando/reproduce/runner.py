@@ -35,6 +35,7 @@ from glissando.reproduce.benchmark import (
     BASE_CONFIG,
     BASELINE_ID,
     BENCHMARK_DATA,
+    RECORD_METRICS,
     TEST_SPLIT,
     TRAIN_SPLIT,
     RunSpec,
@@ -42,16 +43,6 @@ from glissando.reproduce.benchmark import (
 )
 
 RECORD_SCHEMA = 1
-#: Overall metrics kept in a record (``glissando.evaluate.OBJECT_METRICS`` names).
-RECORD_METRICS = (
-    "chamfer_x1000",
-    "acc_10deg10cm",
-    "app_0.2",
-    "app_0.5",
-    "rot_err_deg",
-    "trans_err_cm",
-    "scale_err_pct",
-)
 LOCK_NAME = ".reproduce.lock"
 
 

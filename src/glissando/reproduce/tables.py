@@ -33,6 +33,7 @@ from glissando.reproduce.benchmark import (
     BUDGET,
     PAPER_ROWS,
     PAPER_TABLE1_SYNTHETIC,
+    RECORD_METRICS,
     VARIANTS,
     VARIANTS_BY_NAME,
 )
@@ -392,15 +393,7 @@ def _occlusion_section(runs: Mapping[str, list[Mapping]]) -> list[str]:
 
 
 def _baseline_section(runs: Mapping[str, list[Mapping]], baseline: Mapping | None) -> list[str]:
-    metrics = (
-        "chamfer_x1000",
-        "acc_10deg10cm",
-        "app_0.2",
-        "app_0.5",
-        "rot_err_deg",
-        "trans_err_cm",
-        "scale_err_pct",
-    )
+    metrics = RECORD_METRICS
     lines = ["#### The paper's network in its own setting against the category-mean baseline", ""]
     rows = []
     for name in ("full", "net_star"):
