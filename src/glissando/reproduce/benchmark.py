@@ -89,7 +89,7 @@ class Budget:
 
     variant: str = "full"
     seed: int = 0
-    steps: tuple[int, ...] = (250, 500, 1000, 2000, 4000, 6000)
+    steps: tuple[int, ...] = (250, 500, 1000, 2000, 4000)
 
     @property
     def run_id(self) -> str:
