@@ -41,6 +41,7 @@ def test_plan_holds_every_variant_of_the_paper_with_three_seeds_where_claims_nee
         "latent_128",
         "latent_512",
         "chamfer",
+        "paper_loss_weights",
     }
     for name in ("full", "net_star", "disde"):
         assert {r.seed for r in runs if r.variant.name == name and "budget" not in r.run_id} == {
@@ -72,6 +73,7 @@ def test_every_variant_config_loads_and_switches_what_its_row_says(tmp_path):
         "latent_128": {"latent_dim": 128},
         "latent_512": {"latent_dim": 512},
         "chamfer": {},
+        "paper_loss_weights": {},
     }
     steps = set()
     for spec in benchmark.plan():
@@ -86,6 +88,9 @@ def test_every_variant_config_loads_and_switches_what_its_row_says(tmp_path):
         assert model.num_categories == 0 and not model.category_input
         assert config["seed"] == spec.seed
         assert config["loss"]["shape"] == ("chamfer" if spec.variant.name == "chamfer" else "emd")
+        if spec.variant.name == "paper_loss_weights":  # the paper's Eq. 1 weights
+            paper = {"w_shape": 1.0, "w_kld": 100.0, "w_pose": 100.0, "w_scale": 10.0}
+            assert {k: config["loss"][k] for k in paper} == paper
         if spec.run_id.startswith("budget-"):
             assert config["trainer"]["max_steps"] == max(benchmark.BUDGET.steps)
             assert config["trainer"]["save_at_steps"] == sorted(benchmark.BUDGET.steps)
@@ -240,6 +245,31 @@ def test_a_failing_run_is_counted_and_the_others_go_on(tiny_data, tmp_path, monk
     )
     assert outcome["failed"] == ["disen-s0"] and outcome["done"] == ["disde-s0"]
     assert sorted(p.stem for p in (tmp_path / "records").glob("*.json")) == ["disde-s0"]
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_plan_after_the_run_in_progress(tiny_data, tmp_path, monkeypatch):
+    import signal
+
+    started = []
+
+    def killed(spec, *args, **kwargs):
+        started.append(spec.run_id)
+        os.kill(os.getpid(), signal.SIGTERM)  # as a scheduler would; the run then fails
+        raise RuntimeError("DataLoader worker killed")
+
+    monkeypatch.setattr(runner, "run_one", killed)
+    previous = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        runner.run_reproduction(
+            tmp_path / "runs",
+            data=tiny_data,
+            results=tmp_path / "records",
+            only=["disen-s0", "disde-s0"],
+            data_kwargs=TINY_DATA,
+        )
+    assert started == ["disen-s0"], "the next run must not start after a SIGTERM"
+    assert signal.getsignal(signal.SIGTERM) == previous
 
 
 def test_data_generated_with_other_arguments_is_refused(tmp_path):

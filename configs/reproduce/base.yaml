@@ -1,6 +1,6 @@
 # The reproduction benchmark's base config: the paper network in the paper's setting
 # (configs/nocs_synthetic.yaml: point encoder in training, category-agnostic, pose after the
-# shape decoder, EMD shape loss, the paper's loss weights), sized for a 2-core CPU. Every
+# shape decoder, EMD shape loss), sized for a 2-core CPU, with loss weights rebalanced below. Every
 # variant of `glissando reproduce` is this file plus the `--set` overrides that
 # glissando.reproduce.benchmark.VARIANTS lists; every variant trains the same number of steps.
 #
@@ -29,6 +29,17 @@ data:
   num_points: null          # the model's 512
   num_workers: 1
   cache_windows: true       # decoded pixels kept in the worker: identical samples, 4x faster
+loss:
+  # The paper's weights (1 / 100 / 100 / 10) at this scale: the shape loss stayed flat for 1,000
+  # steps (EMD 0.105 -> 0.105) while the pose term (100 x 0.3) took the shared features, and the
+  # network scored Chamfer x1000 12.5 against the baseline's 2.9 (docs/reproduction.md; the
+  # paper_loss_weights row). These are the demo's ratios moved to EMD's scale (EMD ~ 10x the
+  # squared Chamfer the demo trains on): shape 100 (kl 100x that, the paper's 1:100), pose 10,
+  # scale 1.
+  w_shape: 100.0
+  w_kld: 10000.0
+  w_pose: 10.0
+  w_scale: 1.0
 optim:
   lr: 1.0e-3
   milestones: []

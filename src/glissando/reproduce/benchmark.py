@@ -76,7 +76,17 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("latent_64", "latent 64", ("model.latent_dim=64",)),
     Variant("latent_128", "latent 128", ("model.latent_dim=128",)),
     Variant("latent_512", "latent 512", ("model.latent_dim=512",)),
-    Variant("chamfer", "Glissando-Net (Chamfer)", ("loss.shape=chamfer",)),
+    # Squared Chamfer distances are about 10x smaller than EMD for the same clouds here (the
+    # paper-weights run: training EMD 0.105, test Chamfer x1000 12.5): the demo's Chamfer weight
+    # keeps the shape term's size.
+    Variant("chamfer", "Glissando-Net (Chamfer)", ("loss.shape=chamfer", "loss.w_shape=1000.0")),
+    # The full model with the paper's loss weights (its Eq. 1 values 1 / 100 / 100 and the scale
+    # term's 10): what the base config's rebalanced weights are measured against.
+    Variant(
+        "paper_loss_weights",
+        "Glissando-Net, the paper's loss weights",
+        ("loss.w_shape=1.0", "loss.w_kld=100.0", "loss.w_pose=100.0", "loss.w_scale=10.0"),
+    ),
 )
 VARIANTS_BY_NAME: Mapping[str, Variant] = {v.name: v for v in VARIANTS}
 #: The latent length of the base config (the full model's row of the latent table).

@@ -18,11 +18,13 @@ others go on. Records are written atomically, so a killed process leaves whole f
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -419,42 +421,75 @@ def run_reproduction(
     runs = select_runs(only)
     ensure_data(data, say, data_kwargs)
     outcome: dict[str, list[str]] = {"done": [], "finished": [], "busy": [], "failed": []}
-    for index, spec in enumerate(runs, 1):
-        head = f"reproduce [{index}/{len(runs)}] {spec.run_id}"
-        if rerun:
-            shutil.rmtree(out / spec.run_id, ignore_errors=True)
-            for rid, _ in spec.records:
-                record_path(results, rid).unlink(missing_ok=True)
-        elif finished(spec, results):
-            say(f"{head}: finished (records in {results}) - skipped")
-            outcome["finished"].append(spec.run_id)
-            continue
-        try:
-            with RunLock(out / spec.run_id):
-                say(f"{head}: {' '.join(spec.overrides)}")
-                start = time.perf_counter()
-                written = run_one(spec, data, out, results, base_overrides, say)
-        except RunBusy as busy:
-            say(f"{head}: taken by {busy} - left to it")
-            outcome["busy"].append(spec.run_id)
-            continue
-        except KeyboardInterrupt:
-            say(f"{head}: interrupted; rerun the command to resume it")
-            raise
-        except UserError:
-            raise
-        except Exception as error:  # one failed run never stops the others
-            trace = write_crash_report(f"reproduce-{spec.run_id}", None)
-            say(
-                f"{head}: FAILED ({type(error).__name__}: {error}; trace in {trace}); "
-                "the next runs go on"
-            )
-            outcome["failed"].append(spec.run_id)
-            continue
-        say(f"{head}: done in {time.perf_counter() - start:.0f} s ({', '.join(written)})")
-        outcome["done"].append(spec.run_id)
-        if doc is not None:
-            update_document(doc, results)
+    with stop_on_sigterm() as stopping:
+        for index, spec in enumerate(runs, 1):
+            head = f"reproduce [{index}/{len(runs)}] {spec.run_id}"
+            _run_spec(spec, head, data, out, results, doc, rerun, base_overrides, say, outcome)
+            if stopping():
+                say("reproduce: terminated (SIGTERM); rerun the command to go on")
+                raise KeyboardInterrupt
     if doc is not None:
         update_document(doc, results)
     return outcome
+
+
+@contextlib.contextmanager
+def stop_on_sigterm():
+    """Note a SIGTERM (a scheduler's or ``kill``'s) instead of dying mid-write; yields a function
+    that says whether one came. The run in progress fails (Lightning stops its training, the
+    DataLoader workers die), and the plan then stops instead of starting the next run."""
+    received = []
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def note(signum, frame):
+        received.append(signum)
+
+    try:
+        signal.signal(signal.SIGTERM, note)
+    except ValueError:  # not the main thread: leave signals alone
+        yield lambda: False
+        return
+    try:
+        yield lambda: bool(received)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run_spec(spec, head, data, out, results, doc, rerun, base_overrides, say, outcome) -> None:
+    """One run of :func:`run_reproduction`: skipped, left to its lock's owner, done or failed."""
+    from glissando.reproduce.tables import update_document
+
+    if rerun:
+        shutil.rmtree(out / spec.run_id, ignore_errors=True)
+        for rid, _ in spec.records:
+            record_path(results, rid).unlink(missing_ok=True)
+    elif finished(spec, results):
+        say(f"{head}: finished (records in {results}) - skipped")
+        outcome["finished"].append(spec.run_id)
+        return
+    try:
+        with RunLock(out / spec.run_id):
+            say(f"{head}: {' '.join(spec.overrides)}")
+            start = time.perf_counter()
+            written = run_one(spec, data, out, results, base_overrides, say)
+    except RunBusy as busy:
+        say(f"{head}: taken by {busy} - left to it")
+        outcome["busy"].append(spec.run_id)
+        return
+    except KeyboardInterrupt:
+        say(f"{head}: interrupted; rerun the command to resume it")
+        raise
+    except UserError:
+        raise
+    except Exception as error:  # one failed run never stops the others
+        trace = write_crash_report(f"reproduce-{spec.run_id}", None)
+        say(
+            f"{head}: FAILED ({type(error).__name__}: {error}; trace in {trace}); "
+            "the next runs go on"
+        )
+        outcome["failed"].append(spec.run_id)
+        return
+    say(f"{head}: done in {time.perf_counter() - start:.0f} s ({', '.join(written)})")
+    outcome["done"].append(spec.run_id)
+    if doc is not None:
+        update_document(doc, results)
