@@ -199,6 +199,21 @@ def _test_block(method: Mapping[str, Any], categories: Sequence[str]) -> dict[st
     }
 
 
+def shown_path(path: Path) -> str:
+    """``path`` relative to the working folder when it lies below it (records are committed:
+    they name the repository's folders, not one machine's)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def reproduce_data_option(data: Path) -> str:
+    """The ``--data`` option that re-runs a record (none for the default runs/reproduce/data)."""
+    shown = shown_path(data)
+    return "" if shown == "runs/reproduce/data" else f" --data {shown}"
+
+
 def make_record(
     spec: RunSpec,
     record_id: str,
@@ -226,10 +241,11 @@ def make_record(
         "seed": spec.seed,
         "steps": int(step),
         "overrides": list(spec.overrides),
-        "command": f"glissando reproduce --data {data} --only {spec.run_id}",
+        "command": f"glissando reproduce{reproduce_data_option(data)} --only {spec.run_id}",
         "equivalent": [
-            f"glissando train configs/{BASE_CONFIG} --out RUN --set data.root={data} {settings}",
-            f"glissando evaluate RUN/checkpoints/{checkpoint_name} --data {data} "
+            f"glissando train configs/{BASE_CONFIG} --out RUN --set data.root={shown_path(data)} "
+            f"{settings}",
+            f"glissando evaluate RUN/checkpoints/{checkpoint_name} --data {shown_path(data)} "
             f"--split {TEST_SPLIT} --train-split none --out EVAL"
             + ("" if spec.variant.occlusion else " --no-occlusion"),
         ],
@@ -274,7 +290,7 @@ def baseline_record(metrics: Mapping[str, Any], data: Path, machine, from_run: s
         "seed": None,
         "steps": None,
         "fitted_on": TRAIN_SPLIT,
-        "command": f"glissando reproduce --data {data} --only {from_run}",
+        "command": f"glissando reproduce{reproduce_data_option(data)} --only {from_run}",
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "commit": source_commit(),
         "machine": dict(machine),
