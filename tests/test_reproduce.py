@@ -224,6 +224,12 @@ def test_reproduce_trains_evaluates_records_and_skips_finished_runs(
     assert os.path.getmtime(ckpt) == mtime
     assert json.loads((results / "net_star-s0.json").read_text())["test"] == star["test"]
 
+    # A run folder trained with another config is never evaluated as this run.
+    (results / "net_star-s0.json").unlink()
+    changed = dict(kwargs, base_overrides=[*kwargs["base_overrides"], "optim.lr=0.002"])
+    with pytest.raises(UserError, match=r"net_star-s0: trained with another config \(optim.lr"):
+        runner.run_reproduction(out, **changed)
+
 
 @pytest.mark.slow
 def test_a_failing_run_is_counted_and_the_others_go_on(tiny_data, tmp_path, monkeypatch):

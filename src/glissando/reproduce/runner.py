@@ -324,9 +324,40 @@ def ensure_data(
     generate_demo_data(data, data_kwargs=data_kwargs)
 
 
+def check_run_config(config: dict, run_dir: Path) -> None:
+    """A run folder trained with another config (an older base config, other overrides) is an
+    error naming the keys that differ, never silently evaluated as this run."""
+    import yaml
+
+    saved_path = run_dir / "config.yaml"
+    if not saved_path.is_file():
+        return
+    saved = yaml.safe_load(saved_path.read_text())
+    wanted = yaml.safe_load(yaml.safe_dump(config, sort_keys=False))
+    if saved == wanted:
+        return
+
+    def flat(node, prefix=""):
+        if not isinstance(node, dict):
+            return {prefix[:-1]: node}
+        out = {}
+        for key, value in node.items():
+            out.update(flat(value, f"{prefix}{key}."))
+        return out
+
+    a, b = flat(saved or {}), flat(wanted)
+    keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    shown = ", ".join(f"{k}: {a.get(k)!r} there, {b.get(k)!r} now" for k in keys[:5])
+    raise UserError(
+        f"{run_dir}: trained with another config ({shown}); pass --rerun to train it again, or "
+        "another --out"
+    )
+
+
 def _train(config: dict, run_dir: Path, say) -> dict:
     from glissando.train import fit
 
+    check_run_config(config, run_dir)
     summary_path = run_dir / "summary.json"
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())
