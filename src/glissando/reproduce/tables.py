@@ -396,11 +396,12 @@ def _baseline_section(runs: Mapping[str, list[Mapping]], baseline: Mapping | Non
     metrics = RECORD_METRICS
     lines = ["#### The paper's network in its own setting against the category-mean baseline", ""]
     rows = []
-    for name in ("full", "net_star"):
+    for name in ("full", "net_star", "paper_loss_weights"):
         rows.append(
             [
                 VARIANTS_BY_NAME[name].label,
                 *(format_stat(stat(runs.get(name, []), m), m) for m in metrics),
+                f"`glissando reproduce --only {name}`",
             ]
         )
     base = [baseline] if baseline is not None else []
@@ -408,9 +409,10 @@ def _baseline_section(runs: Mapping[str, list[Mapping]], baseline: Mapping | Non
         [
             "category mean (fitted on camera_train)",
             *(format_stat(stat(base, m), m) for m in metrics),
+            "`glissando reproduce --only full-s0` (fitted in its evaluation)",
         ]
     )
-    lines += _table(["row", *(METRIC_NAMES[m] for m in metrics)], rows)
+    lines += _table(["row", *(METRIC_NAMES[m] for m in metrics), "command"], rows)
     return lines
 
 
