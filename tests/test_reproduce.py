@@ -42,6 +42,7 @@ def test_plan_holds_every_variant_of_the_paper_with_three_seeds_where_claims_nee
         "latent_512",
         "chamfer",
         "paper_loss_weights",
+        "kl_weak",
     }
     for name in ("full", "net_star", "disde"):
         assert {r.seed for r in runs if r.variant.name == name and "budget" not in r.run_id} == {
@@ -74,6 +75,7 @@ def test_every_variant_config_loads_and_switches_what_its_row_says(tmp_path):
         "latent_512": {"latent_dim": 512},
         "chamfer": {},
         "paper_loss_weights": {},
+        "kl_weak": {},
     }
     steps = set()
     for spec in benchmark.plan():
@@ -91,6 +93,8 @@ def test_every_variant_config_loads_and_switches_what_its_row_says(tmp_path):
         if spec.variant.name == "paper_loss_weights":  # the paper's Eq. 1 weights
             paper = {"w_shape": 1.0, "w_kld": 100.0, "w_pose": 100.0, "w_scale": 10.0}
             assert {k: config["loss"][k] for k in paper} == paper
+        if spec.variant.name == "kl_weak":  # shape:KL 1:1 instead of the base's 1:100
+            assert config["loss"]["w_kld"] == config["loss"]["w_shape"] == 100.0
         if spec.run_id.startswith("budget-"):
             assert config["trainer"]["max_steps"] == max(benchmark.BUDGET.steps)
             assert config["trainer"]["save_at_steps"] == sorted(benchmark.BUDGET.steps)

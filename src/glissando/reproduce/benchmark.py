@@ -87,6 +87,10 @@ VARIANTS: tuple[Variant, ...] = (
         "Glissando-Net, the paper's loss weights",
         ("loss.w_shape=1.0", "loss.w_kld=100.0", "loss.w_pose=100.0", "loss.w_scale=10.0"),
     ),
+    # With the base config's KL weight (100x the shape weight, the paper's ratio) the training KL
+    # fell to ~5e-6 within 80 steps (posterior collapse: z carries nothing, so the full model can
+    # only equal Glissando-Net*). Shape:KL 1:1 tests whether a point encoder that is used helps.
+    Variant("kl_weak", "Glissando-Net, KL weight 1/100 of the base", ("loss.w_kld=100.0",)),
 )
 VARIANTS_BY_NAME: Mapping[str, Variant] = {v.name: v for v in VARIANTS}
 #: The latent length of the base config (the full model's row of the latent table).

@@ -302,7 +302,7 @@ def render(records: Mapping[str, Mapping]) -> str:
     lines += ["#### Point encoder and feature transforms (paper Table 8, synthetic)", ""]
     lines += _variant_table(
         runs,
-        [(n, label[n]) for n in ("full", "net_star", "disen", "disde")],
+        [(n, label[n]) for n in ("full", "net_star", "kl_weak", "disen", "disde")],
         ("chamfer_x1000", "acc_10deg10cm"),
         "Table 8",
     )
@@ -396,7 +396,7 @@ def _baseline_section(runs: Mapping[str, list[Mapping]], baseline: Mapping | Non
     metrics = RECORD_METRICS
     lines = ["#### The paper's network in its own setting against the category-mean baseline", ""]
     rows = []
-    for name in ("full", "net_star", "paper_loss_weights"):
+    for name in ("full", "net_star", "kl_weak", "paper_loss_weights"):
         rows.append(
             [
                 VARIANTS_BY_NAME[name].label,
