@@ -61,7 +61,9 @@ def base_config_path() -> Path:
 
 
 def source_commit() -> str | None:
-    """``git describe``-like id of the checkout: short hash, ``+dirty`` with tracked changes."""
+    """``git describe``-like id of the checkout: short hash, ``+dirty`` when a tracked file that
+    can change a result (``src/``, ``configs/``) differs from it; the records and the tables the
+    runs themselves write (``docs/``) do not count."""
     root = repository_root()
 
     def git(*args: str) -> str:
@@ -70,7 +72,7 @@ def source_commit() -> str | None:
 
     try:
         head = git("rev-parse", "--short=7", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", "src", "configs")
     except (OSError, subprocess.CalledProcessError):
         return None
     return f"{head}+dirty" if dirty else head
