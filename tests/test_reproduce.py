@@ -369,6 +369,25 @@ def test_verdicts_follow_the_seed_spread():
     assert "22.0 ± 2.0% (n=3)" in text
 
 
+def test_single_seed_rows_are_judged_against_the_largest_seed_spread():
+    records = {}
+    for seed, c in enumerate([1.0, 1.2, 1.1]):  # full: spread 0.2
+        records[f"full-s{seed}"] = _record("full", seed, c, 0.2)
+    for seed, c in enumerate([3.0, 4.0, 5.0]):  # disde: spread 2.0
+        records[f"disde-s{seed}"] = _record("disde", seed, c, 0.2)
+    records["disen-s0"] = _record("disen", 0, 1.5, 0.2)  # one seed, 0.4 worse than full
+    cells = _claims(tables.render(records))[
+        ("the encoder-side transform helps shape", "Chamfer x1000")
+    ]
+    # Against the full model's own spread (0.2) this would "hold"; DisDe's 2.0 says otherwise.
+    assert cells[3] == "+0.40" and cells[4] == "2.00" and cells[-1] == "within seed spread"
+    # Both rows with seeds: their own spreads (DisDe's), the same figure here.
+    cells = _claims(tables.render(records))[
+        ("the decoder-side transform helps shape", "Chamfer x1000")
+    ]
+    assert cells[4] == "2.00" and cells[-1] == "holds"
+
+
 def test_verdict_without_any_seed_spread_says_so():
     records = {r["id"]: r for r in (_record("full", 0, 1.0, 0.2), _record("chamfer", 0, 2, 0.1))}
     claims = _claims(tables.render(records))

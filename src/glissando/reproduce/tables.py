@@ -9,8 +9,9 @@ typed by hand.
 
 Verdicts. For a claim "A is better than B on metric m", ``d`` is the mean of A minus the mean of
 B, signed so that positive is the claimed direction, and the noise is the seed spread: the
-largest max - min over seeds of A and of B among those with two or more seeds, else the full
-model's (the only estimate there is for single-seed rows). ``|d| <= noise``: "within seed
+larger max - min over seeds of A and of B when both have two or more seeds; when either has one
+seed, the largest max - min of any variant with several seeds (the full model, Glissando-Net*,
+DisDe), the most cautious estimate there is for single-seed rows. ``|d| <= noise``: "within seed
 spread"; ``d > noise``: "holds"; ``d < -noise``: "does not hold". Without any seed spread yet the
 verdict says so. A claim of "no change" (latent 512 vs 256) holds when ``|d| <= noise``.
 """
@@ -166,15 +167,20 @@ def _variant_table(
 
 def noise(runs: Mapping[str, list[Mapping]], names: Sequence[str], metric: str) -> float | None:
     """The seed spread a difference between ``names`` is judged against (module docstring)."""
-    spreads = [
-        s.spread
-        for name in names
-        if (s := stat(runs.get(name, []), metric)) is not None and s.spread is not None
-    ]
-    if spreads:
-        return max(spreads)
-    full = stat(runs.get("full", []), metric)
-    return full.spread if full is not None else None
+
+    def spreads(candidates) -> list[float]:
+        return [
+            s.spread
+            for name in candidates
+            if (s := stat(runs.get(name, []), metric)) is not None and s.spread is not None
+        ]
+
+    own = spreads(names)
+    if len(own) == len(names):
+        return max(own)
+    # A single-seed row has no spread of its own: the largest one measured on any variant.
+    every = spreads(name for name in runs if name != BASELINE_ID)
+    return max(every) if every else None
 
 
 def verdict(difference: float, spread: float | None, same: bool = False) -> str:
