@@ -185,15 +185,23 @@ def _metrics_block(entry: Mapping[str, Any]) -> dict[str, float]:
     return {k: float(entry[k]) for k in RECORD_METRICS if k in entry}
 
 
-def _test_block(method: Mapping[str, Any], categories: Sequence[str]) -> dict[str, Any]:
+def _test_block(method: Mapping[str, Any]) -> dict[str, Any]:
+    """A method's block of ``metrics.json`` (overall, all_objects, one entry per category)."""
+    categories = [c for c in method if c not in ("overall", "all_objects")]
     return {
         "overall": _metrics_block(method["overall"]),
         "per_category": {
-            c: {**_metrics_block(method[c]), "count": int(method[c]["count"])}
-            for c in categories
-            if c in method
+            c: {**_metrics_block(method[c]), "count": int(method[c]["count"])} for c in categories
         },
     }
+
+
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+
+
+def _write_record(results: Path, record: Mapping[str, Any]) -> None:
+    atomic_write_text(record_path(results, record["id"]), json.dumps(record, indent=2) + "\n")
 
 
 def shown_path(path: Path) -> str:
@@ -221,13 +229,14 @@ def make_record(
     machine: Mapping[str, Any],
 ) -> dict[str, Any]:
     """The committed metrics record of one evaluated checkpoint."""
+    from glissando.train.callbacks import snapshot_path
+
     model = metrics["methods"]["Glissando-Net"]
-    categories = [c for c in model if c not in ("overall", "all_objects")]
     done = train_summary["global_step"] - (train_summary.get("resumed_from_step") or 0)
     seconds = float(train_summary["seconds"])
     settings = " ".join(spec.overrides)
     checkpoint_name = (
-        "last.ckpt" if step == train_summary["global_step"] else f"step_{step:07d}.ckpt"
+        "last.ckpt" if step == train_summary["global_step"] else snapshot_path(".", step).name
     )
     record = {
         "schema": RECORD_SCHEMA,
@@ -246,7 +255,7 @@ def make_record(
             f"--split {TEST_SPLIT} --train-split none --out EVAL"
             + ("" if spec.variant.occlusion else " --no-occlusion"),
         ],
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": _utc_now(),
         "commit": source_commit(),
         "machine": dict(machine),
         "train": {
@@ -261,7 +270,7 @@ def make_record(
             "split": TEST_SPLIT,
             "objects": int(metrics["summary"]["objects"]),
             "skipped": metrics["summary"].get("skipped", 0),
-            **_test_block(model, categories),
+            **_test_block(model),
         },
         "occlusion": (
             {k: _metrics_block(v) for k, v in metrics["occlusion"].items()}
@@ -277,7 +286,6 @@ def baseline_record(metrics: Mapping[str, Any], data: Path, machine, from_run: s
     from glissando.demo import BASELINE_NAME
 
     method = metrics["methods"][BASELINE_NAME]
-    categories = [c for c in method if c not in ("overall", "all_objects")]
     return {
         "schema": RECORD_SCHEMA,
         "id": BASELINE_ID,
@@ -288,13 +296,13 @@ def baseline_record(metrics: Mapping[str, Any], data: Path, machine, from_run: s
         "steps": None,
         "fitted_on": TRAIN_SPLIT,
         "command": f"glissando reproduce{reproduce_data_option(data)} --only {from_run}",
-        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": _utc_now(),
         "commit": source_commit(),
         "machine": dict(machine),
         "test": {
             "split": TEST_SPLIT,
             "objects": int(metrics["summary"]["objects"]),
-            **_test_block(method, categories),
+            **_test_block(method),
         },
     }
 
@@ -424,11 +432,10 @@ def run_one(
             data,
             machine,
         )
-        atomic_write_text(record_path(results, record_id), json.dumps(record, indent=2) + "\n")
+        _write_record(results, record)
         written.append(record_id)
         if baseline:
-            base = baseline_record(metrics, data, machine, spec.run_id)
-            atomic_write_text(record_path(results, BASELINE_ID), json.dumps(base, indent=2) + "\n")
+            _write_record(results, baseline_record(metrics, data, machine, spec.run_id))
             written.append(BASELINE_ID)
     return written
 

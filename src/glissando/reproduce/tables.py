@@ -28,6 +28,7 @@ from typing import Any
 
 from glissando.errors import UserError
 from glissando.outputs import atomic_write_text
+from glissando.report import format_value
 from glissando.reproduce.benchmark import (
     BASE_LATENT,
     BASELINE_ID,
@@ -119,19 +120,18 @@ def stat(runs: Sequence[Mapping], metric: str, block: str = "overall") -> Stat |
 
 
 def _value(value: float | None, metric: str) -> str:
-    if value is None:
-        return "-"
-    return f"{100 * value:.1f}%" if metric in PERCENT else f"{value:.2f}"
+    """One cell: accuracies as percentages with one decimal, the rest with two."""
+    if metric in PERCENT:
+        return format_value(value, "pct", digits=1)
+    return format_value(value)
 
 
 def format_stat(s: Stat | None, metric: str) -> str:
     if s is None:
         return "-"
-    scale = 100 if metric in PERCENT else 1
-    unit = "%" if metric in PERCENT else ""
     if s.n == 1:
-        return f"{scale * s.mean:.{1 if unit else 2}f}{unit}"
-    digits = 1 if unit else 2
+        return _value(s.mean, metric)
+    scale, unit, digits = (100, "%", 1) if metric in PERCENT else (1, "", 2)
     return f"{scale * s.mean:.{digits}f} ± {scale * s.sd:.{digits}f}{unit} (n={s.n})"
 
 
@@ -431,26 +431,16 @@ def _budget_section(records: Mapping[str, Mapping], baseline: Mapping | None) ->
         "against the baseline",
         "",
     ]
+    metrics = ("chamfer_x1000", "acc_10deg10cm")
+    baseline_cells = [
+        _value(baseline["test"]["overall"][m], m) if baseline else "-" for m in metrics
+    ]
     rows = []
     for point in points:
-        hours = None
         speed = point["train"].get("steps_per_second")
-        if speed:
-            hours = point["steps"] / speed / 60
-        rows.append(
-            [
-                str(point["steps"]),
-                "-" if hours is None else f"{hours:.0f}",
-                _value(point["test"]["overall"]["chamfer_x1000"], "chamfer_x1000"),
-                _value(point["test"]["overall"]["acc_10deg10cm"], "acc_10deg10cm"),
-                _value(baseline["test"]["overall"]["chamfer_x1000"], "chamfer_x1000")
-                if baseline
-                else "-",
-                _value(baseline["test"]["overall"]["acc_10deg10cm"], "acc_10deg10cm")
-                if baseline
-                else "-",
-            ]
-        )
+        minutes = f"{point['steps'] / speed / 60:.0f}" if speed else "-"
+        ours = [_value(point["test"]["overall"][m], m) for m in metrics]
+        rows.append([str(point["steps"]), minutes, *ours, *baseline_cells])
     if not rows:
         rows.append(["not run yet", "-", "-", "-", "-", "-"])
     lines += _table(
