@@ -36,6 +36,7 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from glissando.devices import cpu_line
 from glissando.model import GlissandoConfig, GlissandoNet, fast_inference
 
 PAPER_SECONDS_PER_FRAME = 0.314
@@ -270,6 +271,7 @@ def main() -> None:
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average "
         f"{os.getloadavg()[0]:.2f} (start of the table's run: {load_at_start:.2f})"
     )
+    print(f"CPU: {cpu_line()}")
     widths = [
         max(len(r[i]) for r in rows + [("figure", "measured", "anchor", "ratio")]) for i in range(4)
     ]

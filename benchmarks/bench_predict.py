@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from glissando.devices import cpu_line
 from glissando.export import calibration_inputs, example_inputs, export_onnx, onnx_session
 from glissando.model import GlissandoConfig, GlissandoNet
 from glissando.predict import Predictor
@@ -228,6 +229,8 @@ def main(argv=None) -> int:
         f"# machine: fp32 matmul rate {matmul_rate() / 1e9:.1f} GFLOP/s (2048^3, "
         f"{args.threads} thread(s)), load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs"
     )
+    # The int8 rows depend on the CPU's integer instructions more than on its float32 rate.
+    print(f"# CPU: {cpu_line()}")
     if args.checkpoint is None:
         print(
             "# int8 accuracy rows: need a trained checkpoint and its data "

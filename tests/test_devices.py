@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from glissando.devices import resolve_device
+from glissando.devices import cpu_description, cpu_line, resolve_device
 from glissando.errors import UserError
 
 
@@ -54,3 +54,27 @@ def test_predictor_checks_its_device():
 
     with pytest.raises(UserError, match="device: 'cuda' is not available"):
         Predictor(perturbed_tiny_model(), device="cuda")
+
+
+def _cpuinfo(tmp_path, flags: str):
+    path = tmp_path / "cpuinfo"
+    block = f"processor\t: {{n}}\nmodel name\t: Test CPU 9000\nflags\t\t: {flags}\n\n"
+    path.write_text(block.format(n=0) + block.format(n=1).replace("Test CPU 9000", "Other"))
+    return path
+
+
+def test_cpu_description_reads_the_model_and_the_int8_dot_product_flags(tmp_path):
+    cpu = cpu_description(_cpuinfo(tmp_path, "fpu sse2 avx2 fma avx512f avx512_vnni"))
+    assert cpu["model"] == "Test CPU 9000"  # the first block's
+    assert cpu["int8_dot_product"] == ["avx512_vnni"]
+    assert cpu["capability"] == torch.backends.cpu.get_cpu_capability()
+    line = cpu_line(_cpuinfo(tmp_path, "sse2 avx2 avx_vnni amx_int8"))
+    assert line.endswith("int8 dot product: avx_vnni, amx_int8")
+
+
+def test_cpu_description_without_flags(tmp_path):
+    assert cpu_description(_cpuinfo(tmp_path, "sse2 avx avx2 fma"))["int8_dot_product"] == []
+    assert cpu_line(_cpuinfo(tmp_path, "sse2 avx2")).endswith("int8 dot product: none")
+    missing = cpu_description(tmp_path / "absent")
+    assert missing["int8_dot_product"] is None and missing["model"]
+    assert cpu_line(tmp_path / "absent").endswith("int8 dot product: unknown")

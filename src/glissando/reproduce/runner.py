@@ -22,7 +22,6 @@ import contextlib
 import datetime
 import json
 import os
-import platform
 import shutil
 import signal
 import subprocess
@@ -31,6 +30,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from glissando.devices import cpu_description
 from glissando.errors import UserError, write_crash_report
 from glissando.outputs import atomic_write_text, output_dir
 from glissando.reproduce.benchmark import (
@@ -88,16 +88,11 @@ def machine_info() -> dict[str, Any]:
         start = time.perf_counter()
         a @ b
         best = min(best, time.perf_counter() - start)
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_description()
     return {
-        "cpu": cpu,
+        "cpu": cpu["model"],
+        "cpu_capability": cpu["capability"],
+        "int8_dot_product": cpu["int8_dot_product"],
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
