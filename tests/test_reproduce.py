@@ -206,9 +206,12 @@ def test_reproduce_trains_evaluates_records_and_skips_finished_runs(
     text = doc.read_text()
     assert text.startswith("# Results\n\nintro\n\n") and text.endswith("after\n")
     assert "old" not in text
-    assert f"| {full['test']['overall']['chamfer_x1000']:.2f} |" in text.replace(
-        "| Glissando-Net (EMD) | ", "| "
-    )
+    full_rows = [
+        [cell.strip() for cell in line.strip("|").split("|")]
+        for line in text.splitlines()
+        if line.startswith("| Glissando-Net (EMD) ")
+    ]
+    assert any(f"{full['test']['overall']['chamfer_x1000']:.2f}" in row for row in full_rows)
     assert "budget-full-s0-step000002" in text
     assert not list(out.rglob(runner.LOCK_NAME))
 

@@ -28,7 +28,7 @@ from typing import Any
 
 from glissando.errors import UserError
 from glissando.outputs import atomic_write_text
-from glissando.report import format_value
+from glissando.report import format_value, markdown_table
 from glissando.reproduce.benchmark import (
     BASE_LATENT,
     BASELINE_ID,
@@ -139,13 +139,9 @@ def _paper(variant: str, table: str, metric: str) -> str:
     return _value(PAPER_ROWS.get(variant, {}).get(table, {}).get(metric), metric)
 
 
-def _row(cells: Sequence[str]) -> str:
-    return "| " + " | ".join(cells) + " |"
-
-
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    align = ["---"] + ["--:"] * (len(header) - 1)
-    return [_row(header), _row(align), *(_row(r) for r in rows), ""]
+    """`report.markdown_table` as the document's lines, with the blank line after it."""
+    return [*markdown_table(header, rows).splitlines(), ""]
 
 
 def _variant_table(
