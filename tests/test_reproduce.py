@@ -391,6 +391,32 @@ def test_single_seed_rows_are_judged_against_the_largest_seed_spread():
     assert cells[4] == "2.00" and cells[-1] == "holds"
 
 
+def test_the_budget_curves_longest_point_is_judged_against_the_baseline():
+    records = {}
+    for seed, c in enumerate([4.0, 4.2, 4.1]):  # full at the base length: spread 0.2
+        records[f"full-s{seed}"] = _record("full", seed, c, 0.05)
+    records["baseline"] = _record("baseline", None, 3.0, 0.05, run="full-s0") | {"id": "baseline"}
+    longest = max(benchmark.BUDGET.steps)
+    shape = f"the paper's network beats the baseline after {longest:,} steps (shape)"
+    claims = _claims(tables.render(records))
+    assert claims[(shape, "Chamfer x1000")][-1] == "not run yet"
+    for steps, chamfer in [(longest // 2, 3.5), (longest, 2.5)]:
+        point = _record("full", 0, chamfer, 0.3, run=benchmark.BUDGET.run_id)
+        records[benchmark.BUDGET.point_id(steps)] = point | {"steps": steps, "train": {}}
+    claims = _claims(tables.render(records))
+    # The longest point (2.5), not the earlier one (3.5) or the 1,000-step runs (4.1).
+    cells = claims[(shape, "Chamfer x1000")]
+    assert cells[2] == "2.50 vs 3.00" and cells[3] == "+0.50" and cells[-1] == "holds"
+    pose = claims[(shape.replace("(shape)", "(pose)"), "10deg10cm")]
+    assert pose[3] == "+25.00 pts" and pose[-1] == "holds"
+    assert (
+        claims[("the paper's network beats the category-mean baseline (shape)", "Chamfer x1000")][
+            -1
+        ]
+        == "does not hold"
+    )
+
+
 def test_verdict_without_any_seed_spread_says_so():
     records = {r["id"]: r for r in (_record("full", 0, 1.0, 0.2), _record("chamfer", 0, 2, 0.1))}
     claims = _claims(tables.render(records))

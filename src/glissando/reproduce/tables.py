@@ -190,6 +190,10 @@ def verdict(difference: float, spread: float | None, same: bool = False) -> str:
     return "holds" if difference > 0 else "does not hold"
 
 
+#: The key of the budget curve's longest point among the seed runs that claims compare.
+LONGEST_BUDGET = "budget (longest)"
+
+
 @dataclasses.dataclass(frozen=True)
 class Claim:
     """ "``better`` beats ``worse`` on ``metric``" (or, ``same``: they do not differ)."""
@@ -242,6 +246,18 @@ CLAIMS: tuple[Claim, ...] = (
     Claim(
         "the paper's network beats the category-mean baseline (pose)",
         "full",
+        BASELINE_ID,
+        "acc_10deg10cm",
+    ),
+    Claim(
+        f"the paper's network beats the baseline after {max(BUDGET.steps):,} steps (shape)",
+        LONGEST_BUDGET,
+        BASELINE_ID,
+        "chamfer_x1000",
+    ),
+    Claim(
+        f"the paper's network beats the baseline after {max(BUDGET.steps):,} steps (pose)",
+        LONGEST_BUDGET,
         BASELINE_ID,
         "acc_10deg10cm",
     ),
@@ -298,6 +314,9 @@ def render(records: Mapping[str, Mapping]) -> str:
     baseline = records.get(BASELINE_ID)
     if baseline is not None:
         runs[BASELINE_ID] = [baseline]
+    points = budget_points(records)
+    if points:
+        runs[LONGEST_BUDGET] = [points[-1]]
     lines: list[str] = []
     label = {v.name: v.label for v in VARIANTS}
 
@@ -352,7 +371,8 @@ def render(records: Mapping[str, Mapping]) -> str:
 
     lines += ["#### Claims", ""]
     claim_rows = [_claim_row(c, runs) for c in CLAIMS]
-    claim_rows.insert(-2, _occlusion_claim(runs))
+    first_baseline = next(i for i, c in enumerate(CLAIMS) if c.worse == BASELINE_ID)
+    claim_rows.insert(first_baseline, _occlusion_claim(runs))
     lines += _table(
         ["claim", "metric", "ours (better vs worse)", "difference", "seed spread", "verdict"],
         claim_rows,
@@ -418,10 +438,15 @@ def _baseline_section(runs: Mapping[str, list[Mapping]], baseline: Mapping | Non
     return lines
 
 
-def _budget_section(records: Mapping[str, Mapping], baseline: Mapping | None) -> list[str]:
-    points = sorted(
+def budget_points(records: Mapping[str, Mapping]) -> list[Mapping]:
+    """The budget curve's records, by training steps."""
+    return sorted(
         (r for r in records.values() if r["run"] == BUDGET.run_id), key=lambda r: r["steps"]
     )
+
+
+def _budget_section(records: Mapping[str, Mapping], baseline: Mapping | None) -> list[str]:
+    points = budget_points(records)
     lines = [
         f"#### Budget curve: {VARIANTS_BY_NAME[BUDGET.variant].label}, seed {BUDGET.seed}, "
         "against the baseline",
