@@ -15,23 +15,31 @@ from __future__ import annotations
 
 import functools
 
+import numpy as np
 import torch
 from torch import nn
 
 
 @functools.lru_cache(maxsize=64)
-def adaptive_pool_matrix(in_size: int, out_size: int) -> torch.Tensor:
-    """``(out_size, in_size)`` float64 matrix whose row ``i`` averages the input cells of output
-    cell ``i`` (PyTorch's adaptive pooling bins: ``[floor(i n / m), ceil((i + 1) n / m))``).
-    Cached per size pair: treat it as read-only."""
-    if in_size < 1 or out_size < 1:
-        raise ValueError(f"pool sizes must be >= 1, got in_size={in_size}, out_size={out_size}")
-    matrix = torch.zeros(out_size, in_size, dtype=torch.float64)
+def _pool_matrix_array(in_size: int, out_size: int) -> np.ndarray:
+    matrix = np.zeros((out_size, in_size), dtype=np.float64)
     for i in range(out_size):
         start = (i * in_size) // out_size
         end = -((-(i + 1) * in_size) // out_size)  # ceil((i + 1) * in_size / out_size)
         matrix[i, start:end] = 1.0 / (end - start)
     return matrix
+
+
+def adaptive_pool_matrix(in_size: int, out_size: int) -> torch.Tensor:
+    """``(out_size, in_size)`` float64 matrix whose row ``i`` averages the input cells of output
+    cell ``i`` (PyTorch's adaptive pooling bins: ``[floor(i n / m), ceil((i + 1) n / m))``).
+
+    The values are cached per size pair and every call returns a new tensor: under
+    ``torch.jit.trace`` (the ONNX exporter's) a cached tensor would be recorded as its creation on
+    a cold cache and as a constant on a warm one, so two traces of one module would differ."""
+    if in_size < 1 or out_size < 1:
+        raise ValueError(f"pool sizes must be >= 1, got in_size={in_size}, out_size={out_size}")
+    return torch.from_numpy(_pool_matrix_array(in_size, out_size).copy())
 
 
 def adaptive_avg_pool2d(x: torch.Tensor, output_size: tuple[int, int]) -> torch.Tensor:
