@@ -59,7 +59,7 @@ def resolve_device(value, argument: str = "device"):
 #: /proc/cpuinfo flags of x86 instructions that multiply-accumulate 8-bit integers in one step.
 #: onnxruntime's integer kernels use them when present; without them (AVX2 alone) an int8
 #: convolution is emulated with 16-bit products and gains far less over float32
-#: (docs/results.md, "Floor ratios and int8 on the quiet machine").
+#: (docs/results.md, "Floor ratios and the int8 bound of an AVX2 CPU").
 INT8_DOT_PRODUCT_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
 
 

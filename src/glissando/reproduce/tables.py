@@ -367,7 +367,7 @@ def render(records: Mapping[str, Mapping]) -> str:
 
     lines += _occlusion_section(runs)
     lines += _baseline_section(runs, baseline)
-    lines += _budget_section(records, baseline)
+    lines += _budget_section(points, baseline)
 
     lines += ["#### Claims", ""]
     claim_rows = [_claim_row(c, runs) for c in CLAIMS]
@@ -445,8 +445,8 @@ def budget_points(records: Mapping[str, Mapping]) -> list[Mapping]:
     )
 
 
-def _budget_section(records: Mapping[str, Mapping], baseline: Mapping | None) -> list[str]:
-    points = budget_points(records)
+def _budget_section(points: Sequence[Mapping], baseline: Mapping | None) -> list[str]:
+    """The budget curve's table of ``points`` (`budget_points`) beside the baseline."""
     lines = [
         f"#### Budget curve: {VARIANTS_BY_NAME[BUDGET.variant].label}, seed {BUDGET.seed}, "
         "against the baseline",
