@@ -219,6 +219,39 @@ def test_models_that_take_the_category_export_a_category_input(tmp_path):
     np.testing.assert_allclose(a.points_canonical, b.points_canonical, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("rotation_repr", ["6d", "axis_twist"])
+def test_pose_options_export_camera_frame_poses_equal_to_pytorch(rotation_repr):
+    """The allocentric frame, the 6D / axis-twist heads and the category-mean prior are part of
+    the exported graph: onnxruntime returns the same camera-frame pose as the network."""
+    model = perturbed_tiny_model(
+        num_categories=6,
+        category_input=True,
+        rotation_repr=rotation_repr,
+        rotation_frame="allocentric",
+        pose_prior=True,
+        pose_head="image",
+        image_pose_source="feature1",
+    )
+    model.set_pose_prior(
+        torch.log(torch.linspace(0.1, 0.4, 6)), torch.tensor([[0.02, -0.01, -1.2]]).repeat(6, 1)
+    )
+    session = onnx_session(export_onnx(model, meta=weights_config(model.config, CATEGORIES)))
+    image, K = _random_inputs(model.config, 4, 7)
+    category_id = torch.tensor([1, 4, 6, 2])
+    with torch.inference_mode():
+        out = model(image, K, category_id=category_id)
+    points, quaternion, translation, scale = session.run(
+        None, {"image": image.numpy(), "K_crop": K.numpy(), "category_id": category_id.numpy()}
+    )
+    # The sign of a quaternion is free; compare the rotations they give.
+    from glissando.geometry import quaternion_to_matrix
+
+    rotation = quaternion_to_matrix(torch.from_numpy(quaternion)).numpy()
+    np.testing.assert_allclose(rotation, out.rotation.numpy(), atol=2e-4)
+    np.testing.assert_allclose(translation, out.translation.numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(scale, out.scale.numpy(), rtol=1e-4)
+
+
 def _shipped_model_config(name: str):
     """``GlissandoConfig`` of a shipped config file's ``model`` section (preset + overrides)."""
     from pathlib import Path

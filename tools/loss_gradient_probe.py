@@ -4,8 +4,8 @@ Usage: python tools/loss_gradient_probe.py [CHECKPOINT|-] [PREFIX] [KEY=VALUE ..
 (defaults: ``-`` = a freshly initialised network, PREFIX ``unet.encoder``). Builds the model of
 ``configs/demo.yaml`` with the given ``--set``-style overrides (or loads CHECKPOINT's weights
 into it), takes one training batch of ``data.root`` and prints, for every term of the loss
-(shape, KL, pose, scale, category), its weighted value and the norm of its gradient with respect
-to the parameters whose names start with PREFIX. Used to find which term drives the image encoder
+(shape, KL, pose, scale, category, rotation), its weighted value and the norm of its gradient
+with respect to the parameters whose names start with PREFIX. Used to find which term drives the image encoder
 of the demo (docs/results.md, Demo): e.g. ``python tools/loss_gradient_probe.py -
 unet.encoder model.point_encoder=true model.image_norm=batch model.num_categories=6
 loss.w_category=1``.
@@ -45,6 +45,7 @@ def main() -> None:
         "pose": loss_config.w_pose,
         "scale": loss_config.w_scale,
         "category": loss_config.w_category,
+        "rotation": loss_config.w_rotation,
     }
     params = [p for name, p in model.named_parameters() if name.startswith(prefix)]
     if not params:

@@ -16,6 +16,12 @@
   spin. We chose this over a symmetry-aware minimum because it gives a unique, smooth target (the
   minimum over sampled spins is quantised and its gradient switches between spins).
 * ``L_scale``: ``|log s_hat - log s|``, for the scale head (ours; the paper has none).
+* ``loss.rotation_loss: axes`` (ours) replaces the per-point rotation part by
+  ``w_rotation * L_rotation`` (:func:`symmetry_aware_rotation_loss`): the mean distance between
+  the predicted and true rotated canonical axes, only the symmetry axis +y for the rotations that
+  the evaluation compares by that axis (:func:`glissando.categories.rotation_symmetric`: bottle,
+  bowl, can, and mugs whose handle is hidden), so the loss ignores exactly what the metric
+  ignores; the pose term is then the translation error alone.
 
 Every term is returned per sample ``(B,)`` and as the batch mean, so callers can log and weight
 them separately. All terms are computed in float32, also under autocast (``precision:
@@ -32,6 +38,7 @@ from typing import Any
 
 import torch
 
+from glissando.categories import rotation_symmetric
 from glissando.geometry import canonicalize_symmetric_rotation
 from glissando.ops import value_checks_enabled
 
@@ -45,6 +52,9 @@ POSE_FORMS = ("coupled", "decoupled")
 EMD_CPU_PATHS = ("numba", "numpy", "torch")
 #: Symmetry handling choices of ``LossConfig.symmetry``.
 SYMMETRY_MODES = ("canonicalize", "none")
+#: ``LossConfig.rotation_loss``: "per_point" = the rotation inside the per-point pose term (the
+#: paper); "axes" = its own term, :func:`symmetry_aware_rotation_loss` (needs the decoupled form).
+ROTATION_LOSSES = ("per_point", "axes")
 
 
 @dataclasses.dataclass
@@ -66,8 +76,20 @@ class LossConfig:
     rotation_weight: float = 1.0
     symmetry: str = "canonicalize"
     pose_form: str = "coupled"
+    rotation_loss: str = "per_point"
+    # rotation_loss="axes" only: weight of the rotation term (chord lengths of unit axes, ~rad).
+    w_rotation: float = 1.0
 
     def __post_init__(self):
+        if self.rotation_loss not in ROTATION_LOSSES:
+            raise ValueError(
+                f"loss.rotation_loss must be one of {ROTATION_LOSSES}, got {self.rotation_loss!r}"
+            )
+        if self.rotation_loss == "axes" and self.pose_form != "decoupled":
+            raise ValueError(
+                "loss.rotation_loss=axes needs loss.pose_form=decoupled (the coupled per-point "
+                "term already contains the rotation)"
+            )
         if self.pose_form not in POSE_FORMS:
             raise ValueError(f"loss.pose_form must be one of {POSE_FORMS}, got {self.pose_form!r}")
         if self.shape not in SHAPE_LOSSES:
@@ -81,7 +103,15 @@ class LossConfig:
             raise ValueError(
                 f"loss.symmetry must be one of {SYMMETRY_MODES}, got {self.symmetry!r}"
             )
-        for name in ("w_shape", "w_kld", "w_pose", "w_scale", "w_category", "rotation_weight"):
+        for name in (
+            "w_shape",
+            "w_kld",
+            "w_pose",
+            "w_scale",
+            "w_category",
+            "rotation_weight",
+            "w_rotation",
+        ):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"loss.{name} must be a finite number >= 0, got {value!r}")
@@ -173,6 +203,67 @@ def decoupled_pose_loss(
     return rotation_weight * rotation + translation
 
 
+def symmetry_aware_rotation_loss(
+    R_pred: torch.Tensor, R_gt: torch.Tensor, axis_only: torch.Tensor
+) -> torch.Tensor:
+    """Distance between rotations as the evaluation sees them: ``(B,)``, chord lengths of unit
+    vectors (``2 sin(angle / 2)``, ~radians for small errors).
+
+    Args:
+        R_pred, R_gt: ``(B, 3, 3)`` rotations canonical -> camera.
+        axis_only: ``(B,)`` bool: compare the rotated symmetry axis (canonical +y, the second
+            column) alone, as :func:`glissando.metrics.rotation_error_deg` does for the
+            rotations :func:`glissando.categories.rotation_symmetric` names; otherwise the mean
+            over the three rotated axes.
+
+    The norms are not squared (bounded gradients, as the per-point term); a tiny epsilon inside
+    the square root keeps the gradient finite where the rotations coincide.
+    """
+    B = R_pred.shape[0]
+    for name, value in (("R_pred", R_pred), ("R_gt", R_gt)):
+        if tuple(value.shape) != (B, 3, 3):
+            raise ValueError(f"{name} must have shape ({B}, 3, 3), got {tuple(value.shape)}")
+    if tuple(axis_only.shape) != (B,):
+        raise ValueError(f"axis_only must have shape ({B},), got {tuple(axis_only.shape)}")
+    chords = torch.sqrt((R_pred - R_gt).pow(2).sum(dim=-2) + 1e-12)  # (B, 3): per axis
+    return torch.where(axis_only.to(torch.bool), chords[:, 1], chords.mean(dim=-1))
+
+
+def axis_twist_loss(output: Any, R_gt: torch.Tensor, axis_only: torch.Tensor) -> torch.Tensor:
+    """Rotation term of ``rotation_repr="axis_twist"``: ``(B,)``.
+
+    ``||R_hat e_y - R e_y||`` (the symmetry axis, every object) plus, where the evaluation
+    compares the whole rotation (not ``axis_only``), the spin's cross-entropy over the bins
+    (nats) and the L1 error of the true bin's offset (bins). The spin target is read in the
+    head's frame (``output.head_to_camera``, the viewing ray's rotation for allocentric heads),
+    about the true axis (`glissando.model.heads.axis_twist_from_rotation`).
+    """
+    from glissando.model.heads import axis_twist_from_rotation, twist_bin_targets
+
+    R_pred = output.rotation.float()
+    axis_chord = torch.sqrt((R_pred[:, :, 1] - R_gt[:, :, 1]).pow(2).sum(dim=-1) + 1e-12)
+    logits = output.twist_logits.float()
+    offsets = output.twist_offsets.float()
+    R_head = R_gt
+    if output.head_to_camera is not None:
+        R_head = output.head_to_camera.float().transpose(1, 2) @ R_gt
+    _, phi = axis_twist_from_rotation(R_head)
+    index, offset = twist_bin_targets(phi, logits.shape[1])
+    spin = torch.nn.functional.cross_entropy(logits, index, reduction="none")
+    spin = spin + (offsets.gather(1, index[:, None]).squeeze(1) - offset).abs()
+    return axis_chord + torch.where(axis_only.to(torch.bool), torch.zeros_like(spin), spin)
+
+
+def symmetry_aware_rotation_loss_naive(R_pred, R_gt, axis_only) -> torch.Tensor:
+    """Loop twin of :func:`symmetry_aware_rotation_loss` (one sample and axis at a time)."""
+    out = []
+    for b in range(R_pred.shape[0]):
+        axes = [1] if bool(axis_only[b]) else [0, 1, 2]
+        chords = [torch.sqrt(((R_pred[b, :, i] - R_gt[b, :, i]) ** 2).sum() + 1e-12) for i in axes]
+        out.append(torch.stack(chords).mean())
+    return torch.stack(out)
+
+
 def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     """KL(N(mu, exp(logvar)) || N(0, I)) averaged over latent dimensions: ``(B,)``.
 
@@ -241,6 +332,18 @@ def shape_loss(
     raise ValueError(f"unknown shape loss {kind!r}; expected one of {SHAPE_LOSSES}")
 
 
+def _compared_by_axis(batch: dict[str, Any], symmetry: str, R_gt: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: the rotations the evaluation compares by their symmetry axis alone
+    (:func:`glissando.categories.rotation_symmetric`); none with ``loss.symmetry=none``."""
+    if symmetry == "none":
+        return torch.zeros(R_gt.shape[0], dtype=torch.bool, device=R_gt.device)
+    for key in ("symmetric", "category", "handle_visible"):
+        if key not in batch:
+            raise ValueError(f"loss.rotation_loss=axes needs {key!r} in the batch")
+    rule = rotation_symmetric(batch["symmetric"], batch["category"], batch["handle_visible"])
+    return torch.as_tensor(rule, device=R_gt.device).reshape(-1)
+
+
 def glissando_loss(
     output: Any, batch: dict[str, Any], config: LossConfig
 ) -> dict[str, torch.Tensor]:
@@ -256,9 +359,10 @@ def glissando_loss(
         config: weights and switches.
 
     Returns:
-        dict of scalar tensors: ``loss`` (weighted total), ``shape``, ``kld``, ``pose`` (metres),
-        ``scale`` (log units), ``category`` (cross-entropy, nats; 0 when off); each term is the
-        batch mean, unweighted.
+        dict of scalar tensors: ``loss`` (weighted total), ``shape``, ``kld``, ``pose`` (metres;
+        the translation alone with ``rotation_loss="axes"``), ``scale`` (log units),
+        ``category`` (cross-entropy, nats; 0 when off), ``rotation`` (chord lengths; 0 unless
+        ``rotation_loss="axes"``); each term is the batch mean, unweighted.
     """
     # Autocast off: its lower-precision op list (matmul, bmm, baddbmm, ...) would otherwise
     # compute the pose term's posed points and the Chamfer candidates in bf16 / fp16.
@@ -295,12 +399,26 @@ def _glissando_loss_float32(
         terms["kld"] = kl_divergence(output.mu.float(), output.logvar.float()).mean()
     else:
         terms["kld"] = zero
-    R_target = target_rotation(R_gt, batch.get("symmetric"), config.symmetry)
-    if config.pose_form == "decoupled":
+    terms["rotation"] = zero
+    if config.rotation_loss == "axes":
+        axis_only = _compared_by_axis(batch, config.symmetry, R_gt)
+        if getattr(output, "twist_logits", None) is not None:
+            terms["rotation"] = axis_twist_loss(output, R_gt, axis_only).mean()
+        else:
+            terms["rotation"] = symmetry_aware_rotation_loss(R_pred, R_gt, axis_only).mean()
+        terms["pose"] = torch.sqrt((t_pred - t_gt).pow(2).sum(dim=-1) + 1e-12).mean()
+    elif getattr(output, "twist_logits", None) is not None:
+        raise ValueError(
+            "model.rotation_repr=axis_twist is trained by its own rotation term: set "
+            "loss.rotation_loss=axes (and loss.pose_form=decoupled)"
+        )
+    elif config.pose_form == "decoupled":
+        R_target = target_rotation(R_gt, batch.get("symmetric"), config.symmetry)
         terms["pose"] = decoupled_pose_loss(
             gt_points, R_pred, t_pred, R_target, t_gt, s_gt, config.rotation_weight
         ).mean()
     else:
+        R_target = target_rotation(R_gt, batch.get("symmetric"), config.symmetry)
         terms["pose"] = per_point_pose_loss(
             gt_points, R_pred, t_pred, s_pred, R_target, t_gt, s_gt
         ).mean()
@@ -314,5 +432,6 @@ def _glissando_loss_float32(
         + config.w_pose * terms["pose"]
         + config.w_scale * terms["scale"]
         + config.w_category * terms["category"]
+        + config.w_rotation * terms["rotation"]
     )
     return {"loss": total, **terms}

@@ -28,6 +28,12 @@ from typing import Any
 from glissando.errors import UserError
 
 POSE_HEAD_MODES = ("decoder", "image", "none", "joint")
+#: ``rotation_repr``: the rotation head's output (glissando.model.heads).
+ROTATION_REPRS = ("quaternion", "6d", "axis_twist")
+#: ``rotation_frame``: what the rotation head's rotation is relative to (glissando.model.heads).
+ROTATION_FRAMES = ("camera", "allocentric")
+#: ``image_pose_source``: the U-Net map of ``pose_head="image"``.
+IMAGE_POSE_SOURCES = ("bottleneck", "feature1")
 IMAGE_NORMS = ("group", "batch")
 
 # Number of U-Net encoder (and decoder) groups. Fixed by the architecture: the feature transforms
@@ -135,9 +141,29 @@ class GlissandoConfig:
     pose_head: str = "decoder"  # "decoder" | "image" | "none" | "joint"
     pose_hidden: tuple[int, ...] = (1024, 512, 256, 128)  # 4 hidden + 1 output = 5 FC layers
     image_pose_pool: int = 4  # pose_head="image": bottleneck pooled to (p, p) and flattened
+    # pose_head="image": the map the pose and scale heads read, "bottleneck" (stride 32, the
+    # paper's ablation) or "feature1" (Feature 1: the U-Net decoder's stride-8 map, 8c
+    # channels), whose finer layout keeps where the parts that show the orientation are.
+    image_pose_source: str = "bottleneck"
     scale_head: bool = True  # False: scale = default_scale (metres) for every input
     scale_hidden: tuple[int, ...] = (256, 64)
     default_scale: float = 0.2  # metres; the scale when scale_head is False
+    # Beyond the paper (docs/model.md, "Pose options"). The rotation head's output: "quaternion"
+    # (the paper's 4 values) or "6d" (two matrix columns, Gram-Schmidt; Zhou et al. 2019).
+    # "axis_twist": the symmetry axis (3 values) and the spin about it as twist_bins classes
+    # with an offset each (glissando.model.heads; trained with loss.rotation_loss=axes).
+    rotation_repr: str = "quaternion"
+    twist_bins: int = 12
+    # "camera": the head predicts the camera-frame rotation (the paper); "allocentric": the
+    # rotation relative to the viewing ray through the crop centre, which is what a crop shows;
+    # the network converts it to the camera frame itself, so every output is camera-frame.
+    rotation_frame: str = "camera"
+    # Size and depth as residuals from the category's training-set means (model buffers
+    # `pose_prior_log_scale`, `pose_prior_translation`, set by the trainer from the training
+    # split), with zero-initialised output layers: the untrained network predicts the
+    # category-mean size and crop translation. Needs the category (num_categories > 0): the
+    # given one with category_input, else the category head's probabilities mix the means.
+    pose_prior: bool = False
     # Initial biases so training starts sane: object diagonal (m) and the crop-invariant depth
     # z * S / f (metres), roughly the metric width of the crop at the object: ~object size *
     # crop margin (0.25 m: a 0.2 m object in a crop 1.25x its size; NOCS camera: depth ~0.6 m).
@@ -260,6 +286,36 @@ class GlissandoConfig:
             raise UserError(
                 f"GlissandoConfig.pose_head must be one of {POSE_HEAD_MODES}, "
                 f"got {self.pose_head!r}"
+            )
+        if self.rotation_repr not in ROTATION_REPRS:
+            raise UserError(
+                f"GlissandoConfig.rotation_repr must be one of {ROTATION_REPRS}, "
+                f"got {self.rotation_repr!r}"
+            )
+        _check_positive("twist_bins", self.twist_bins)
+        if self.image_pose_source not in IMAGE_POSE_SOURCES:
+            raise UserError(
+                f"GlissandoConfig.image_pose_source must be one of {IMAGE_POSE_SOURCES}, "
+                f"got {self.image_pose_source!r}"
+            )
+        if self.image_pose_source != "bottleneck" and self.pose_head != "image":
+            raise UserError(
+                "GlissandoConfig.image_pose_source is read by pose_head='image' only, got "
+                f"pose_head={self.pose_head!r}"
+            )
+        if self.rotation_frame not in ROTATION_FRAMES:
+            raise UserError(
+                f"GlissandoConfig.rotation_frame must be one of {ROTATION_FRAMES}, "
+                f"got {self.rotation_frame!r}"
+            )
+        if self.pose_prior and self.num_categories == 0:
+            raise UserError(
+                "GlissandoConfig.pose_prior needs the category (the means are per category): "
+                "set num_categories"
+            )
+        if self.pose_prior and self.pose_head == "none":
+            raise UserError(
+                "GlissandoConfig.pose_prior needs a pose head (pose_head='none' predicts no pose)"
             )
         if len(self.pose_hidden) == 0 or any(d <= 0 for d in self.pose_hidden):
             raise UserError("GlissandoConfig.pose_hidden must be non-empty positive widths")

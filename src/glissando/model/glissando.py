@@ -31,8 +31,12 @@ from glissando.model.decoder import PointDecoder
 from glissando.model.heads import (
     PoseHeads,
     ScaleHead,
+    decode_axis_twist,
     decode_translation,
     normalize_quaternion,
+    quaternion_product,
+    rotation_from_6d,
+    viewing_ray_quaternion,
 )
 from glissando.model.pointnet2 import PointCloudEncoder
 from glissando.model.transform import (
@@ -56,7 +60,11 @@ class GlissandoOutput(NamedTuple):
     - ``scale (B,)``: bbox diagonal, metres; so ``x_cam = scale * rotation @ x_can + translation``;
     - ``mu, logvar (B, latent_dim)``: the VAE posterior when the encoder ran, else None;
     - ``category_logits (B, num_categories)``: the auxiliary category classifier's logits (class
-      ``k`` is ``category_id = k + 1``) when `GlissandoConfig.num_categories` > 0, else None.
+      ``k`` is ``category_id = k + 1``) when `GlissandoConfig.num_categories` > 0, else None;
+    - ``twist_logits, twist_offsets (B, twist_bins)``: the spin classifier of
+      ``rotation_repr="axis_twist"`` (else None) and ``head_to_camera (B, 3, 3)``, the rotation
+      from the head's frame to the camera's (the viewing ray's with ``rotation_frame=
+      "allocentric"``, else None: the identity); the loss reads the spin's target through it.
     """
 
     points: torch.Tensor
@@ -67,6 +75,9 @@ class GlissandoOutput(NamedTuple):
     mu: torch.Tensor | None
     logvar: torch.Tensor | None
     category_logits: torch.Tensor | None = None
+    twist_logits: torch.Tensor | None = None
+    twist_offsets: torch.Tensor | None = None
+    head_to_camera: torch.Tensor | None = None
 
 
 def predicted_category_ids(category_logits: torch.Tensor) -> torch.Tensor:
@@ -141,7 +152,12 @@ class GlissandoNet(nn.Module):
             )
 
         if config.pose_head == "image":
-            pose_in = self.unet.bottleneck_channels * config.image_pose_pool**2
+            pose_channels = (
+                self.unet.bottleneck_channels
+                if config.image_pose_source == "bottleneck"
+                else feature_channels[0]
+            )
+            pose_in = pose_channels * config.image_pose_pool**2
             self.image_pose_pool = AdaptiveAvgPool2d(config.image_pose_pool)
         else:
             pose_in = self.point_decoder.out_features
@@ -154,11 +170,49 @@ class GlissandoNet(nn.Module):
                 joint=config.pose_head == "joint",
                 init_depth_ratio=config.init_depth_ratio,
                 norm_layer=norm_layer,
+                rotation_repr=config.rotation_repr,
+                residual_translation=config.pose_prior,
+                twist_bins=config.twist_bins,
             )
         self.scale_head: ScaleHead | None = None
         if config.scale_head:
-            self.scale_head = ScaleHead(pose_in, config.scale_hidden, config.init_scale, norm_layer)
+            self.scale_head = ScaleHead(
+                pose_in, config.scale_hidden, config.init_scale, norm_layer, config.pose_prior
+            )
+        if config.pose_prior:
+            # Per category (class k = category_id k + 1): mean log scale (log metres) and mean
+            # translation parameters (du, dv, log z S / f) of the training split; buffers, so
+            # they travel in checkpoints and exports. Until `set_pose_prior` they hold the
+            # initial biases of a model without the prior.
+            count = config.num_categories
+            self.register_buffer(
+                "pose_prior_log_scale", torch.full((count,), math.log(config.init_scale))
+            )
+            self.register_buffer(
+                "pose_prior_translation",
+                torch.tensor([0.0, 0.0, math.log(config.init_depth_ratio)]).repeat(count, 1),
+            )
         self.reset_parameters()
+
+    def set_pose_prior(self, log_scale: torch.Tensor, translation: torch.Tensor) -> None:
+        """Set the category means of `GlissandoConfig.pose_prior`: ``log_scale (C,)`` (log
+        metres) and ``translation (C, 3)`` (``(du, dv, log z S / f)`` of
+        `glissando.model.encode_translation`), class ``k`` = ``category_id k + 1``."""
+        if not self.config.pose_prior:
+            raise ValueError("set_pose_prior: this model has no pose prior (config.pose_prior)")
+        count = self.config.num_categories
+        log_scale = torch.as_tensor(log_scale, dtype=torch.float32)
+        translation = torch.as_tensor(translation, dtype=torch.float32)
+        if log_scale.shape != (count,) or translation.shape != (count, 3):
+            raise ValueError(
+                f"set_pose_prior: expected log_scale ({count},) and translation ({count}, 3), "
+                f"got {tuple(log_scale.shape)} and {tuple(translation.shape)}"
+            )
+        if not (torch.isfinite(log_scale).all() and torch.isfinite(translation).all()):
+            raise ValueError("set_pose_prior: the category means must be finite")
+        with torch.no_grad():
+            self.pose_prior_log_scale.copy_(log_scale)
+            self.pose_prior_translation.copy_(translation)
 
     # ------------------------------------------------------------------------------------------
     def reset_parameters(self) -> None:
@@ -388,24 +442,50 @@ class GlissandoNet(nn.Module):
             points_pred = points_pred + mix.view_as(points_pred)
 
         if self.image_pose_pool is not None:
-            pose_features = torch.flatten(self.image_pose_pool(unet.bottleneck), 1)
+            source = unet.bottleneck if cfg.image_pose_source == "bottleneck" else unet.features[0]
+            pose_features = torch.flatten(self.image_pose_pool(source), 1)
         else:
             pose_features = hidden
+        from glissando.geometry import matrix_to_quaternion, quaternion_to_matrix
+
         if self.pose_heads is not None:
-            raw_q, t_params = self.pose_heads(pose_features)
+            raw_rotation, t_params = self.pose_heads(pose_features)
         else:
             # Placeholders (no pose is predicted): identity rotation, crop centre at the initial
             # depth ratio, so downstream code sees finite values.
-            raw_q = image.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(b, 4)
+            raw_rotation = image.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(b, 4)
             t_params = image.new_tensor([0.0, 0.0, math.log(cfg.init_depth_ratio)])
             t_params = t_params.expand(b, 3)
-        quaternion = normalize_quaternion(raw_q)
-        from glissando.geometry import quaternion_to_matrix
-
-        rotation_pred = quaternion_to_matrix(quaternion)
-        translation_pred = decode_translation(t_params, K_crop, cfg.image_size)
+        twist_logits = twist_offsets = head_to_camera = None
+        if self.pose_heads is None or cfg.rotation_repr == "quaternion":
+            quaternion = normalize_quaternion(raw_rotation)
+            rotation_pred = quaternion_to_matrix(quaternion)
+        else:
+            if cfg.rotation_repr == "6d":
+                rotation_pred = rotation_from_6d(raw_rotation)
+            else:
+                rotation_pred, twist_logits, twist_offsets = decode_axis_twist(
+                    raw_rotation, cfg.twist_bins
+                )
+            quaternion = matrix_to_quaternion(rotation_pred)
+        if cfg.rotation_frame == "allocentric":
+            # Head rotation is relative to the crop centre's viewing ray: R_camera = R_ray R.
+            ray = viewing_ray_quaternion(K_crop, cfg.image_size)
+            head_to_camera = quaternion_to_matrix(ray)
+            quaternion = normalize_quaternion(quaternion_product(ray, quaternion))
+            rotation_pred = head_to_camera @ rotation_pred
+        log_scale = None
         if self.scale_head is not None:
-            scale_pred = torch.exp(self.scale_head(pose_features))
+            log_scale = self.scale_head(pose_features)
+        if cfg.pose_prior and self.pose_heads is not None:
+            # Residuals from the category's means, mixed by the given one-hot category or the
+            # category head's probabilities.
+            t_params = t_params + category_weights @ self.pose_prior_translation.to(image.dtype)
+            if log_scale is not None:
+                log_scale = log_scale + category_weights @ self.pose_prior_log_scale.to(image.dtype)
+        translation_pred = decode_translation(t_params, K_crop, cfg.image_size)
+        if log_scale is not None:
+            scale_pred = torch.exp(log_scale)
         else:
             scale_pred = image.new_full((b,), cfg.default_scale)
         return GlissandoOutput(
@@ -417,6 +497,9 @@ class GlissandoNet(nn.Module):
             mu=mu,
             logvar=logvar,
             category_logits=category_logits,
+            twist_logits=twist_logits,
+            twist_offsets=twist_offsets,
+            head_to_camera=head_to_camera,
         )
 
     # ------------------------------------------------------------------------------------------

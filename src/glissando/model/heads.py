@@ -21,6 +21,29 @@ in crop pixels),
 - ``t = z * K_crop^{-1} (u, v, 1)``: back-projection to metres in the camera frame.
 
 `encode_translation` is the exact inverse (used for tests and as a regression target).
+
+Rotation (``GlissandoConfig.rotation_repr``, ``rotation_frame``; docs/model.md):
+
+- ``"quaternion"`` (the paper): 4 raw values, normalised (`normalize_quaternion`);
+  ``"6d"`` (Zhou et al., CVPR 2019): 6 raw values read as two 3-vectors (the first two columns of
+  the matrix, row-major ``(3, 2)``), orthonormalised by Gram-Schmidt (`rotation_from_6d`):
+  continuous, with no antipodal or normalisation singularity.
+- ``"axis_twist"``: the symmetry axis and the spin about it, predicted apart (swing-twist):
+  3 raw values for the rotated canonical +y axis ``a`` (normalised) and, for ``K =
+  twist_bins`` bins of the spin ``phi`` about that axis, ``K`` logits and ``K`` offsets (in
+  bins). ``R = A(a) R_up R_y(phi)`` with ``R_up = diag(1, -1, -1)`` (the upright pose: canonical
+  +y along the camera's up, -y) and ``A(a)`` the smallest rotation taking -y onto ``a``;
+  ``phi = (k + 0.5 + offset_k) 2 pi / K`` for the most likely bin ``k``. The spin is a
+  classification: a multimodal guess picks a mode instead of averaging the modes into a wrong
+  rotation, and the symmetric objects' loss simply leaves the spin out
+  (`glissando.losses`).
+- ``"camera"`` (egocentric, the paper): the head's rotation is canonical -> camera.
+  ``"allocentric"``: the head's rotation is relative to the viewing ray through the crop
+  centre: ``R_camera = R_ray R_head`` with ``R_ray`` the smallest rotation taking the camera's
+  +z axis onto that ray (`viewing_ray_quaternion`). An object that moves across the image along
+  with its ray keeps its appearance in the crop and its allocentric rotation, whereas its
+  camera-frame rotation changes by up to ``atan(offset / f)`` (~19 deg for 200 px at
+  f = 591 px), which a crop cannot show.
 """
 
 from __future__ import annotations
@@ -47,10 +70,28 @@ def mlp(
     return nn.Sequential(*layers)
 
 
-def _init_output(layer: nn.Linear, bias: Sequence[float]) -> None:
+#: Output bias of the rotation head per ``GlissandoConfig.rotation_repr``: the identity rotation.
+ROTATION_BIAS = {
+    "quaternion": (0.0, 0.0, 0.0, 1.0),
+    "6d": (1.0, 0.0, 0.0, 1.0, 0.0, 0.0),
+}
+
+
+def rotation_bias(rotation_repr: str, twist_bins: int) -> tuple[float, ...]:
+    """The rotation head's output bias: the identity rotation, or for ``"axis_twist"`` the
+    upright axis (-y) with uniform bin logits and zero offsets."""
+    if rotation_repr == "axis_twist":
+        return (0.0, -1.0, 0.0) + (0.0,) * (2 * twist_bins)
+    return ROTATION_BIAS[rotation_repr]
+
+
+def _init_output(layer: nn.Linear, bias: Sequence[float], zero: bool = False) -> None:
     # Small weights: the first predictions are the bias (a sane pose), and the gradients still
-    # reach the hidden layers.
-    nn.init.normal_(layer.weight, 0.0, 1e-3)
+    # reach the hidden layers. ``zero``: a residual head that must start at exactly its prior.
+    if zero:
+        nn.init.zeros_(layer.weight)
+    else:
+        nn.init.normal_(layer.weight, 0.0, 1e-3)
     with torch.no_grad():
         layer.bias.copy_(torch.tensor(bias, dtype=layer.bias.dtype))
 
@@ -60,6 +101,118 @@ def normalize_quaternion(q: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     the division never makes NaN; an exactly zero output stays zero)."""
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(eps)
     return torch.where(q[..., 3:4] < 0, -q, q)
+
+
+def rotation_from_6d(raw: torch.Tensor) -> torch.Tensor:
+    """``(..., 6)`` -> rotation ``(..., 3, 3)``: the values are the first two columns of the
+    matrix (row-major ``(3, 2)``), orthonormalised by Gram-Schmidt (roma.special_gramschmidt)."""
+    import roma
+
+    return roma.special_gramschmidt(raw.reshape(*raw.shape[:-1], 3, 2))
+
+
+#: ``R_up``: the rotation of an upright object (canonical +y onto the camera's up, -y).
+UPRIGHT = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
+
+
+def _smallest_rotation_from_up(axis: torch.Tensor) -> torch.Tensor:
+    """``(B, 3)`` unit vectors -> ``(B, 3, 3)``: the smallest rotation taking -y onto each (the
+    half-angle quaternion ``normalize((u x a, 1 + u . a))`` with ``u = -y``; defined except for
+    ``a = +y``, an upside-down object, where the norm is clamped)."""
+    from glissando.geometry import quaternion_to_matrix
+
+    x, y, z = axis.unbind(-1)
+    # u x a with u = (0, -1, 0): (-z, 0, x); u . a = -y.
+    q = torch.stack([-z, torch.zeros_like(y), x, 1.0 - y], dim=-1)
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-8)
+    return quaternion_to_matrix(q)
+
+
+def rotation_from_axis_twist(axis: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+    """The rotation with canonical +y onto ``axis (B, 3)`` (unit) and spin ``phi (B,)`` (radians)
+    about it: ``A(axis) R_up R_y(phi)`` (module docstring)."""
+    c, s = torch.cos(phi), torch.sin(phi)
+    zero, one = torch.zeros_like(phi), torch.ones_like(phi)
+    spin = torch.stack(
+        [
+            torch.stack([c, zero, s], -1),
+            torch.stack([zero, one, zero], -1),
+            torch.stack([-s, zero, c], -1),
+        ],
+        dim=-2,
+    )
+    upright = spin.new_tensor(UPRIGHT)
+    return _smallest_rotation_from_up(axis) @ upright @ spin
+
+
+def axis_twist_from_rotation(rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of `rotation_from_axis_twist`: ``(B, 3, 3)`` -> ``axis (B, 3)``, ``phi (B,)`` in
+    ``[0, 2 pi)``."""
+    axis = rotation[..., :, 1]
+    upright = rotation.new_tensor(UPRIGHT)
+    spin = upright.transpose(-1, -2) @ _smallest_rotation_from_up(axis).transpose(-1, -2) @ rotation
+    phi = torch.atan2(spin[..., 0, 2], spin[..., 0, 0])
+    return axis, torch.remainder(phi, 2 * math.pi)
+
+
+def twist_bin_targets(phi: torch.Tensor, bins: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spin ``phi (B,)`` radians -> its bin ``(B,)`` int64 in ``0..bins-1`` and the offset from
+    the bin's centre ``(B,)`` in bins, in ``[-0.5, 0.5)``."""
+    position = torch.remainder(phi, 2 * math.pi) * (bins / (2 * math.pi))
+    index = torch.floor(position).long().clamp_(0, bins - 1)
+    return index, position - index - 0.5
+
+
+def decode_axis_twist(raw: torch.Tensor, bins: int):
+    """Raw ``(B, 3 + 2 bins)`` head output -> ``(rotation (B, 3, 3), logits (B, bins), offsets
+    (B, bins))``; the spin is the most likely bin's centre plus its offset."""
+    axis = raw[:, :3]
+    axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-8)
+    logits, offsets = raw[:, 3 : 3 + bins], raw[:, 3 + bins : 3 + 2 * bins]
+    index = logits.argmax(dim=-1, keepdim=True)
+    offset = offsets.gather(-1, index).squeeze(-1)
+    phi = (index.squeeze(-1).to(raw.dtype) + 0.5 + offset) * (2 * math.pi / bins)
+    return rotation_from_axis_twist(axis, phi), logits, offsets
+
+
+def quaternion_product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``a b`` of ``(..., 4)`` xyzw quaternions: the rotation ``R(a) R(b)``."""
+    import roma
+
+    return roma.quat_product(a, b)
+
+
+def viewing_ray_quaternion(K_crop: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+    """``K_crop (B, 3, 3)``, ``image_size (H, W)`` -> unit quaternion ``(B, 4)`` xyzw of the
+    smallest rotation taking the camera's +z axis onto the ray through the crop centre.
+
+    For unit vectors ``a = e_z`` and ``b`` (the ray), the half-angle quaternion is
+    ``normalize((a x b, 1 + a . b))``; ``1 + a . b > 0`` for every ray in front of the camera, so
+    no trigonometry and no branch (exportable).
+    """
+    h, w = image_size
+    # K^-1 (u, v, 1) of the upper-triangular K, written out (ONNX has no linalg.solve).
+    fx, fy = K_crop[..., 0, 0], K_crop[..., 1, 1]
+    skew, cx, cy = K_crop[..., 0, 1], K_crop[..., 0, 2], K_crop[..., 1, 2]
+    y_n = ((h - 1) / 2.0 - cy) / fy
+    x_n = ((w - 1) / 2.0 - cx - skew * y_n) / fx
+    ray = torch.stack([x_n, y_n, torch.ones_like(x_n)], dim=-1)
+    ray = ray / torch.linalg.vector_norm(ray, dim=-1, keepdim=True)
+    x, y, z = ray.unbind(-1)
+    # e_z x ray = (-y, x, 0); e_z . ray = z.
+    q = torch.stack([-y, x, torch.zeros_like(z), 1.0 + z], dim=-1)
+    return q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+
+
+def camera_to_allocentric(
+    rotation: torch.Tensor, K_crop: torch.Tensor, image_size: tuple[int, int]
+) -> torch.Tensor:
+    """Canonical -> camera ``rotation (B, 3, 3)`` -> the allocentric rotation ``R_ray^T R`` of a
+    crop (the exact inverse of the network's conversion; for analysis and tests)."""
+    from glissando.geometry import quaternion_to_matrix
+
+    R_ray = quaternion_to_matrix(viewing_ray_quaternion(K_crop, image_size))
+    return R_ray.transpose(-1, -2) @ rotation
 
 
 def _crop_focal_ratio(K_crop: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
@@ -112,43 +265,67 @@ class PoseHeads(nn.Module):
         joint: bool,
         init_depth_ratio: float,
         norm_layer: NormLayer,
+        rotation_repr: str = "quaternion",
+        residual_translation: bool = False,
+        twist_bins: int = 12,
     ):
         super().__init__()
         self.joint = joint
-        self._quaternion_bias = (0.0, 0.0, 0.0, 1.0)  # identity rotation, xyzw
-        self._translation_bias = (0.0, 0.0, math.log(init_depth_ratio))  # crop centre
+        # Identity rotation: xyzw quaternion, or the first two columns of I (row-major (3, 2)).
+        self._rotation_bias = rotation_bias(rotation_repr, twist_bins)
+        self.rotation_width = len(self._rotation_bias)
+        # A residual from the category's mean translation parameters starts at exactly zero
+        # (weights and bias), so the untrained head predicts the category mean.
+        self.residual_translation = residual_translation
+        self._translation_bias = (
+            (0.0, 0.0, 0.0) if residual_translation else (0.0, 0.0, math.log(init_depth_ratio))
+        )
         if joint:
-            self.pose = mlp(in_features, hidden, 7, norm_layer)
+            self.pose = mlp(in_features, hidden, self.rotation_width + 3, norm_layer)
         else:
-            self.rotation = mlp(in_features, hidden, 4, norm_layer)
+            self.rotation = mlp(in_features, hidden, self.rotation_width, norm_layer)
             self.translation = mlp(in_features, hidden, 3, norm_layer)
 
     def reset_output_layers(self) -> None:
         if self.joint:
-            _init_output(self.pose[-1], self._quaternion_bias + self._translation_bias)
+            _init_output(self.pose[-1], self._rotation_bias + self._translation_bias)
+            if self.residual_translation:
+                nn.init.zeros_(self.pose[-1].weight[self.rotation_width :])
         else:
-            _init_output(self.rotation[-1], self._quaternion_bias)
-            _init_output(self.translation[-1], self._translation_bias)
+            _init_output(self.rotation[-1], self._rotation_bias)
+            _init_output(
+                self.translation[-1], self._translation_bias, zero=self.residual_translation
+            )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x (B, in_features)`` -> raw rotation ``(B, 4 | 6 | 3 + 2 bins)`` and translation
+        parameters ``(B, 3)`` (residuals from the category mean with ``residual_translation``)."""
         if self.joint:
             out = self.pose(x)
-            return out[:, :4], out[:, 4:]
+            return out[:, : self.rotation_width], out[:, self.rotation_width :]
         return self.rotation(x), self.translation(x)
 
 
 class ScaleHead(nn.Module):
-    """``(B, in_features)`` -> ``log s`` ``(B,)`` (s = metric bbox diagonal, metres)."""
+    """``(B, in_features)`` -> ``log s`` ``(B,)`` (s = metric bbox diagonal, metres), or its
+    residual from the category's mean log scale (``residual``)."""
 
     def __init__(
-        self, in_features: int, hidden: Sequence[int], init_scale: float, norm_layer: NormLayer
+        self,
+        in_features: int,
+        hidden: Sequence[int],
+        init_scale: float,
+        norm_layer: NormLayer,
+        residual: bool = False,
     ):
         super().__init__()
-        self._bias = (math.log(init_scale),)
+        # residual: the output is added to the category's mean log scale and starts at 0.
+        self.residual = residual
+        self._bias = (0.0,) if residual else (math.log(init_scale),)
         self.mlp = mlp(in_features, hidden, 1, norm_layer)
 
     def reset_output_layers(self) -> None:
-        _init_output(self.mlp[-1], self._bias)
+        _init_output(self.mlp[-1], self._bias, zero=self.residual)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.mlp(x).squeeze(-1)

@@ -63,6 +63,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "symmetry": "canonicalize",
         "pose_form": "coupled",  # coupled (per-point loss on the scaled points) | decoupled
         "rotation_weight": 1.0,  # decoupled only: factor on the rotation part
+        # per_point (the paper: rotation inside the pose term) | axes (its own term, the
+        # evaluation's symmetry rule; needs pose_form=decoupled), weighted by w_rotation
+        "rotation_loss": "per_point",
+        "w_rotation": 1.0,
     },
     "optim": {
         "optimizer": "adam",  # adam | adamw | sgd

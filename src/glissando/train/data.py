@@ -9,6 +9,7 @@ goes through the registry's builders (evaluation uses the same function, with
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from glissando.data.registry import (
 )
 from glissando.data.registry import build_dataset as build_registered_dataset
 from glissando.data.samples import read_sample_list, select_samples
-from glissando.data.schema import SkipBadSamples, is_special_name, skip_bad_collate
+from glissando.data.schema import BadSample, SkipBadSamples, is_special_name, skip_bad_collate
 from glissando.errors import UserError
 
 
@@ -272,3 +273,48 @@ class GlissandoDataModule(pl.LightningDataModule):
         if self.val_set is None:
             return []
         return self._loader(self.val_set, False, training=False)
+
+
+def fit_pose_prior(
+    dataset,
+    num_categories: int,
+    image_size: tuple[int, int],
+    max_samples: int = 1000,
+    seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The category means of `GlissandoConfig.pose_prior` from up to ``max_samples`` training
+    samples (a fixed random order): ``log_scale (C,)`` = mean ``log s`` (log metres) and
+    ``translation (C, 3)`` = mean ``(du, dv, log z S / f)`` of
+    `glissando.model.encode_translation` in the sample's crop; class ``k`` = ``category_id k +
+    1``. A bad sample is skipped; a category without samples is an error naming it."""
+    import numpy as np
+
+    from glissando.model import encode_translation
+
+    order = np.random.default_rng(seed).permutation(len(dataset))[:max_samples]
+    log_scales: list[list[float]] = [[] for _ in range(num_categories)]
+    params: list[list[torch.Tensor]] = [[] for _ in range(num_categories)]
+    for index in order:
+        sample = dataset[int(index)]
+        if isinstance(sample, BadSample):  # SkipBadSamples' marker: one bad file, skipped
+            continue
+        k = int(sample["category_id"]) - 1
+        if not 0 <= k < num_categories:
+            raise UserError(
+                f"pose prior: sample {sample.get('image_id', index)} has category_id {k + 1}, "
+                f"outside 1..{num_categories} (model.num_categories)"
+            )
+        t = torch.as_tensor(sample["t"], dtype=torch.float64).reshape(1, 3)
+        K = torch.as_tensor(sample["K_crop"], dtype=torch.float64).reshape(1, 3, 3)
+        params[k].append(encode_translation(t, K, image_size)[0])
+        log_scales[k].append(math.log(float(sample["s"])))
+    missing = [k + 1 for k in range(num_categories) if not log_scales[k]]
+    if missing:
+        raise UserError(
+            f"pose prior (model.pose_prior): no training samples of category_id {missing} "
+            f"among {len(order)} samples; every category of the model (model.num_categories) "
+            "needs training samples (check data.categories)"
+        )
+    log_scale = torch.tensor([sum(v) / len(v) for v in log_scales], dtype=torch.float32)
+    translation = torch.stack([torch.stack(v).mean(dim=0) for v in params]).float()
+    return log_scale, translation

@@ -158,6 +158,14 @@ class GlissandoLightningModule(pl.LightningModule):
             sync_dist=self._world_size() > 1,  # log the global batch's loss under DDP
         )
         self.log("train/skipped_samples", float(self.skipped_samples), batch_size=batch_size)
+        trainer = self._trainer
+        every = 1 if trainer is None else max(1, int(trainer.log_every_n_steps))
+        if self.global_step % every == 0:
+            # The training crops' rotation error under the evaluation's rule: the learning curve
+            # on training data beside val/rot_err_deg (a host sync, so only when logging).
+            rot = validation_rotation_errors(output.rotation.float(), batch)
+            self.log("train/rot_err_deg", rot.mean(), batch_size=batch_size)
+            self.log("train/rot_err_median_deg", rot.median(), batch_size=batch_size)
         return loss
 
     # -- non-finite losses ---------------------------------------------------------------
@@ -236,6 +244,7 @@ class GlissandoLightningModule(pl.LightningModule):
         rot = validation_rotation_errors(output.rotation.float(), batch)
         trans = 100.0 * (output.translation.float() - batch["t"].float()).norm(dim=-1)
         metrics["val/rot_err_deg"] = rot.mean()
+        metrics["val/rot_under_10deg"] = (rot < 10).float().mean()
         metrics["val/trans_err_cm"] = trans.mean()
         metrics["val/acc_10deg10cm"] = ((rot < 10) & (trans < 10)).float().mean()
         scale_ratio = output.scale.float() / batch["s"].float().reshape(-1)

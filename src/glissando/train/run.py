@@ -44,7 +44,7 @@ from glissando.train.callbacks import (
     TextProgress,
 )
 from glissando.train.config import model_config_from, save_config, validate_config
-from glissando.train.data import GlissandoDataModule, dataset_categories
+from glissando.train.data import GlissandoDataModule, dataset_categories, fit_pose_prior
 from glissando.train.module import GlissandoLightningModule
 
 
@@ -110,6 +110,13 @@ def fit(
         "train": copy.deepcopy(config),
     }
     module = GlissandoLightningModule(**hparams)
+    if model_config.pose_prior and ckpt_path is None:
+        # A resumed run reads the means back from its checkpoint (model buffers).
+        module.model.set_pose_prior(
+            *fit_pose_prior(
+                data_module.train_set, model_config.num_categories, model_config.image_size
+            )
+        )
 
     trainer_cfg = config["trainer"]
     callbacks: list[Any] = [
