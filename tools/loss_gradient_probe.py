@@ -5,8 +5,8 @@ Usage: python tools/loss_gradient_probe.py [CHECKPOINT|-] [PREFIX] [KEY=VALUE ..
 ``configs/demo.yaml`` with the given ``--set``-style overrides (or loads CHECKPOINT's weights
 into it), takes one training batch of ``data.root`` and prints, for every term of the loss
 (shape, KL, pose, scale, category, rotation), its weighted value and the norm of its gradient
-with respect to the parameters whose names start with PREFIX. Used to find which term drives the image encoder
-of the demo (docs/results.md, Demo): e.g. ``python tools/loss_gradient_probe.py -
+with respect to the parameters whose names start with PREFIX. Used to find which term drives the
+image encoder of the demo (docs/results.md, Demo): e.g. ``python tools/loss_gradient_probe.py -
 unet.encoder model.point_encoder=true model.image_norm=batch model.num_categories=6
 loss.w_category=1``.
 """
