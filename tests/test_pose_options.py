@@ -387,3 +387,16 @@ def test_the_image_pose_head_can_read_feature_1_and_the_source_is_checked():
         demo_like_config(pose_head="image", image_pose_source="stem")
     with pytest.raises(UserError, match="read by pose_head='image' only"):
         demo_like_config(pose_head="decoder", image_pose_source="feature1")
+
+
+def test_the_tensor_rule_equals_the_metrics_rule():
+    from glissando.categories import rotation_symmetric_tensor
+
+    rng = np.random.default_rng(0)
+    names = ["bottle", "bowl", "camera", "can", "laptop", "mug"]
+    category = [names[k] for k in rng.integers(0, 6, 50)]
+    symmetric = torch.as_tensor([c in ("bottle", "bowl", "can") for c in category])
+    visible = torch.as_tensor(rng.random(50) < 0.5)
+    expected = rotation_symmetric(symmetric, category, visible)
+    got = rotation_symmetric_tensor(symmetric, category, visible)
+    assert got.dtype == torch.bool and got.tolist() == expected.tolist()

@@ -76,8 +76,14 @@ def test_tiny_training_learns_and_writes_a_complete_run(tiny_data, tmp_path):
         "lr",
         "val/chamfer_x1000",
         "val/acc_10deg10cm",
+        "val/rot_under_10deg",
+        # The learning curve on training crops, scored after each logging step.
+        "train/rot_err_deg",
+        "train/rot_err_median_deg",
     ):
         assert name in curves, name
+    logged = [step for step, _ in curves["train/rot_err_deg"]]
+    assert len(logged) >= 2 and all(0 <= v <= 180 for _, v in curves["train/rot_err_deg"])
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))
     # Checkpoints load without running code and hold the documented hyper-parameters.
     for name in ("last.ckpt", "best.ckpt"):

@@ -72,6 +72,9 @@ def _training_batch(config: GlissandoConfig, b: int, seed: int = 0) -> dict:
         "s": 0.15 + 0.1 * torch.rand(b, generator=g),
         "symmetric": torch.arange(b) % 2 == 0,
         "category_id": torch.arange(b) % 6 + 1,
+        # As a collated batch has them (docs/internals.md): the rotation error's symmetry rule.
+        "category": [NOCS_CATEGORIES[k % 6] for k in range(b)],
+        "handle_visible": torch.ones(b, dtype=torch.bool),
         "hierarchy": {k: [torch.as_tensor(v) for v in hierarchy[k]] for k in ("fps", "group")},
     }
     return batch
@@ -377,3 +380,25 @@ def test_a_non_finite_loss_is_reported_after_a_sync_free_step(monkeypatch):
     calls["n"] = 1
     with pytest.raises(Exception, match=r"non-finite training loss at step 0 \(epoch 0, batch 7\)"):
         module.training_step(batch, 7)
+
+
+@pytest.mark.parametrize("rotation_repr", ["6d", "axis_twist"])
+def test_pose_options_training_step_has_no_host_sync(rotation_repr, monkeypatch):
+    # The symmetry rule of the axes loss is evaluated on the device (categories' tensor rule).
+    torch.manual_seed(0)
+    config = GlissandoConfig.tiny().replace(
+        num_categories=6,
+        category_input=True,
+        point_encoder=False,
+        rotation_repr=rotation_repr,
+        rotation_frame="allocentric",
+        pose_prior=True,
+        pose_head="image",
+        image_pose_source="feature1",
+    )
+    model = GlissandoNet(config).train()
+    batch = _training_batch(config, b=4)
+    loss = LossConfig(shape="chamfer", pose_form="decoupled", rotation_loss="axes")
+    terms = _assert_step_has_no_host_sync(model, batch, loss, monkeypatch)
+    assert float(terms["rotation"]) > 0
+    assert model.pose_heads.rotation[-1].weight.grad.abs().sum() > 0

@@ -68,8 +68,27 @@ def rotation_symmetric(symmetric, category, handle_visible) -> np.ndarray:
     """
     symmetric = np.asarray(_plain(symmetric), dtype=bool)
     visible = np.asarray(_plain(handle_visible), dtype=bool)
-    mug = np.asarray(category, dtype=object) == HANDLE_CATEGORY
-    return symmetric | (mug.astype(bool) & ~visible)
+    return _compared_by_axis(symmetric, _is_handle_category(category), visible)
+
+
+def _is_handle_category(category) -> np.ndarray:
+    return (np.asarray(category, dtype=object) == HANDLE_CATEGORY).astype(bool)
+
+
+def _compared_by_axis(symmetric, mug, visible):
+    # The rule itself, for numpy and torch bool arrays alike.
+    return symmetric | (mug & ~visible)
+
+
+def rotation_symmetric_tensor(symmetric, category, handle_visible):
+    """`rotation_symmetric` for torch tensors, on their device without a host synchronisation
+    (the training loss on an accelerator): ``symmetric``, ``handle_visible`` ``(B,)`` bool
+    tensors on one device, ``category`` ``B`` names (host strings) -> ``(B,)`` bool tensor."""
+    import torch
+
+    mug = torch.as_tensor(_is_handle_category(category).reshape(-1), device=symmetric.device)
+    visible = handle_visible.bool().reshape(-1)
+    return _compared_by_axis(symmetric.bool().reshape(-1), mug, visible)
 
 
 def _plain(value):

@@ -38,7 +38,7 @@ from typing import Any
 
 import torch
 
-from glissando.categories import rotation_symmetric
+from glissando.categories import rotation_symmetric_tensor
 from glissando.geometry import canonicalize_symmetric_rotation
 from glissando.ops import value_checks_enabled
 
@@ -334,14 +334,17 @@ def shape_loss(
 
 def _compared_by_axis(batch: dict[str, Any], symmetry: str, R_gt: torch.Tensor) -> torch.Tensor:
     """``(B,)`` bool: the rotations the evaluation compares by their symmetry axis alone
-    (:func:`glissando.categories.rotation_symmetric`); none with ``loss.symmetry=none``."""
+    (:func:`glissando.categories.rotation_symmetric_tensor`, the rule of the metric, on the
+    device); none with ``loss.symmetry=none``."""
     if symmetry == "none":
         return torch.zeros(R_gt.shape[0], dtype=torch.bool, device=R_gt.device)
     for key in ("symmetric", "category", "handle_visible"):
         if key not in batch:
             raise ValueError(f"loss.rotation_loss=axes needs {key!r} in the batch")
-    rule = rotation_symmetric(batch["symmetric"], batch["category"], batch["handle_visible"])
-    return torch.as_tensor(rule, device=R_gt.device).reshape(-1)
+    # Collated batches hold them as tensors on the batch's device already.
+    symmetric = torch.as_tensor(batch["symmetric"], device=R_gt.device)
+    visible = torch.as_tensor(batch["handle_visible"], device=R_gt.device)
+    return rotation_symmetric_tensor(symmetric, batch["category"], visible)
 
 
 def glissando_loss(

@@ -80,6 +80,8 @@ class GlissandoLightningModule(pl.LightningModule):
         self._non_finite_where: torch.Tensor | None = None
         self._non_finite_values: torch.Tensor | None = None
         self._non_finite_names: list[str] = []
+        # (detached predicted rotations, their targets) of a logging step, scored after it.
+        self._rotation_to_score: tuple | None = None
 
     # -- steps ----------------------------------------------------------------------------
     def forward(self, batch: Mapping, training: bool):
@@ -158,14 +160,12 @@ class GlissandoLightningModule(pl.LightningModule):
             sync_dist=self._world_size() > 1,  # log the global batch's loss under DDP
         )
         self.log("train/skipped_samples", float(self.skipped_samples), batch_size=batch_size)
-        trainer = self._trainer
-        every = 1 if trainer is None else max(1, int(trainer.log_every_n_steps))
-        if self.global_step % every == 0:
-            # The training crops' rotation error under the evaluation's rule: the learning curve
-            # on training data beside val/rot_err_deg (a host sync, so only when logging).
-            rot = validation_rotation_errors(output.rotation.float(), batch)
-            self.log("train/rot_err_deg", rot.mean(), batch_size=batch_size)
-            self.log("train/rot_err_median_deg", rot.median(), batch_size=batch_size)
+        if self.global_step % self._log_every() == 0:
+            # The training crops' rotation error (the learning curve on training data beside
+            # val/rot_err_deg) is scored in on_train_batch_end, which reads the host anyway on
+            # these steps: training_step itself stays free of host synchronisations.
+            keys = ("R", "symmetric", "category", "handle_visible")
+            self._rotation_to_score = (output.rotation.detach(), {k: batch[k] for k in keys})
         return loss
 
     # -- non-finite losses ---------------------------------------------------------------
@@ -213,10 +213,18 @@ class GlissandoLightningModule(pl.LightningModule):
             "set trainer.gradient_clip_val, or check the data)."
         )
 
-    def on_train_batch_end(self, outputs, batch, batch_idx):
+    def _log_every(self) -> int:
         trainer = self._trainer
-        every = 1 if trainer is None else max(1, int(trainer.log_every_n_steps))
-        if self.global_step % every == 0:
+        return 1 if trainer is None else max(1, int(trainer.log_every_n_steps))
+
+    def on_train_batch_end(self, outputs, batch, batch_idx):
+        if self._rotation_to_score is not None:
+            rotation, targets = self._rotation_to_score
+            self._rotation_to_score = None
+            rot = validation_rotation_errors(rotation.float(), targets)
+            self.log("train/rot_err_deg", rot.mean(), batch_size=int(rot.numel()))
+            self.log("train/rot_err_median_deg", rot.median(), batch_size=int(rot.numel()))
+        if self.global_step % self._log_every() == 0:
             self.check_non_finite_losses()
 
     def on_train_epoch_end(self):
