@@ -96,7 +96,8 @@ def test_doctor_on_objectron(records, tmp_path):
 
 
 def test_splits_categories_and_refused_options(records, tmp_path):
-    from glissando.data.registry import DatasetOptions, build_dataset
+    from glissando.data.options import DatasetOptions
+    from glissando.data.registry import build_dataset
 
     root, _ = records
     with pytest.raises(UserError, match="valid splits: train, test, all"):

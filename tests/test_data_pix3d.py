@@ -121,7 +121,8 @@ def test_split_errors_name_the_split_and_the_file(pix3d_root, tmp_path):
 
 
 def test_builder_refuses_options_it_cannot_honour(pix3d_root):
-    from glissando.data.registry import DatasetOptions, build_dataset
+    from glissando.data.options import DatasetOptions
+    from glissando.data.registry import build_dataset
 
     with pytest.raises(UserError, match=r"augment=True \(config key data.augment\)"):
         build_dataset("pix3d", pix3d_root, "all", DatasetOptions(augment=True))

@@ -11,7 +11,8 @@ import pytest
 from glissando.cli import main
 from glissando.data import samples
 from glissando.data.fixtures import write_nocs_fixture
-from glissando.data.registry import DatasetOptions, build_dataset
+from glissando.data.options import DatasetOptions
+from glissando.data.registry import build_dataset
 from glissando.errors import UserError
 
 

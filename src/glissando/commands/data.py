@@ -362,7 +362,8 @@ def run_subset(args) -> int:
     from pathlib import Path
 
     from glissando.data import samples
-    from glissando.data.registry import DatasetOptions, build_dataset
+    from glissando.data.options import DatasetOptions
+    from glissando.data.registry import build_dataset
     from glissando.errors import UserError
 
     if args.categories is not None and args.per_category is None:

@@ -147,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
 def _calibration_inputs(config, args: argparse.Namespace) -> list[tuple]:
     """The static int8 calibration crops of ``--calibration`` (the model's crop size and input
     convention; no shapes read)."""
-    from glissando.data.registry import DatasetOptions, build_dataset
+    from glissando.data.options import DatasetOptions
+    from glissando.data.registry import build_dataset
     from glissando.export import calibration_inputs
 
     options = DatasetOptions(

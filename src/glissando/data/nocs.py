@@ -78,7 +78,7 @@ from glissando.data.io import (
     read_vector_file,
 )
 from glissando.data.meshes import cache_dir, cached_canonical_points, point_hierarchy
-from glissando.data.registry import DatasetOptions, unknown_split
+from glissando.data.options import DatasetOptions, unknown_split
 from glissando.data.schema import SampleError, raise_first_problem
 from glissando.errors import UserError
 from glissando.io_pickle import restricted_load

@@ -42,7 +42,7 @@ from glissando import geometry
 from glissando.categories import OBJECTRON_CATEGORIES, OBJECTRON_SYMMETRIC, category_id
 from glissando.data.augment import check_occlusion, occlude
 from glissando.data.crops import crop_and_resize_u8
-from glissando.data.registry import DatasetOptions, unknown_split
+from glissando.data.options import DatasetOptions, unknown_split
 from glissando.data.schema import SampleError, raise_first_problem
 from glissando.data.tfrecord import (
     RecordError,

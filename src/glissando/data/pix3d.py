@@ -50,7 +50,7 @@ from glissando.data.crops import (
 )
 from glissando.data.io import read_color, read_image_array
 from glissando.data.meshes import cached_canonical_points, point_hierarchy
-from glissando.data.registry import DatasetOptions, unknown_split
+from glissando.data.options import DatasetOptions, unknown_split
 from glissando.data.schema import SampleError, raise_first_problem
 from glissando.errors import UserError
 

@@ -317,7 +317,8 @@ def validate_config(config: dict, source: str = "config") -> dict:
     data = config["data"]
     if not isinstance(data["train_splits"], list) or not data["train_splits"]:
         raise UserError(f"{source}: data.train_splits must be a non-empty list of split names")
-    from glissando.data.registry import dataset_spec, unknown_split
+    from glissando.data.options import unknown_split
+    from glissando.data.registry import dataset_spec
 
     try:
         spec = dataset_spec(data["dataset"])

@@ -1,6 +1,6 @@
 """Training data: datasets from a config's ``data`` section, the epoch sampler, the DataModule.
 
-:func:`build_dataset` turns the config into :class:`glissando.data.registry.DatasetOptions` and
+:func:`build_dataset` turns the config into :class:`glissando.data.options.DatasetOptions` and
 goes through the registry's builders (evaluation uses the same function, with
 ``training=False``). :class:`GlissandoDataModule` concatenates the training splits, takes the
 ``max_*_samples`` subsets, wraps everything in ``SkipBadSamples`` and makes DataLoaders with an
@@ -15,8 +15,8 @@ from pathlib import Path
 import lightning.pytorch as pl
 import torch
 
+from glissando.data.options import DatasetOptions
 from glissando.data.registry import (
-    DatasetOptions,
     base_datasets,
     dataset_spec,
     subset,
@@ -35,7 +35,7 @@ def world_size(trainer_cfg: Mapping) -> int:
 
 
 def dataset_options(data_cfg: Mapping, model_config, training: bool):
-    """The :class:`glissando.data.registry.DatasetOptions` that a config's ``data`` section and
+    """The :class:`glissando.data.options.DatasetOptions` that a config's ``data`` section and
     its model ask of the loader, for training (``augment`` and the point hierarchy) or not.
 
     ``num_points`` defaults to the model's for datasets with shapes; the hierarchy is computed in
