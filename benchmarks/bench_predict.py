@@ -14,7 +14,7 @@ The int8 accuracy cost needs trained weights: with ``--checkpoint CKPT --data RO
 checkpoint and its dataset; ``--split``, default the checkpoint's validation split) the
 checkpoint is exported to float32 and to int8 ONNX files, each file is loaded with
 `Predictor.from_pretrained` (backend onnxruntime) and evaluated over the split by
-`glissando.evaluate` (`predict_dataset`, `object_metrics`, `aggregate`: the definitions
+`glissando.evaluation` (`predict_dataset`, `object_metrics`, `aggregate`: the definitions
 `glissando evaluate` uses; overall = mean over categories), next to the checkpoint in eager
 PyTorch. Rows: Chamfer x1000, 10deg10cm, rotation / translation / scale errors, file sizes and
 the int8 - float32 differences.
@@ -51,7 +51,7 @@ TARGET_SPEEDUP = 1.3
 INT8_TARGET_SPEEDUP = 1.8
 #: Crops of the training split that calibrate the static int8 model of the accuracy rows.
 CALIBRATION_SAMPLES = 128
-#: Metrics of the accuracy table: (key of `glissando.evaluate.aggregate`, label, factor).
+#: Metrics of the accuracy table: (key of `glissando.evaluation.records.aggregate`, label, factor).
 ACCURACY_METRICS = (
     ("chamfer_x1000", "Chamfer x1000", 1.0),
     ("acc_10deg10cm", "10deg10cm %", 100.0),
@@ -87,12 +87,9 @@ def engine_accuracy(
         "int8-static":
         {"overall": aggregate()["overall"], "file": Path | None, "bytes": int | None}}}``.
     """
-    from glissando.evaluate import (
-        aggregate,
-        evaluation_data_config,
-        object_metrics,
-        predict_dataset,
-    )
+    from glissando.evaluation.inference import predict_dataset
+    from glissando.evaluation.records import aggregate, object_metrics
+    from glissando.evaluation.run import evaluation_data_config
     from glissando.train.data import build_dataset, validation_samples
     from glissando.weights import load_training_checkpoint, weights_config
 

@@ -73,7 +73,7 @@ def _independent_overall(path: Path, dataset) -> dict[str, float]:
 def test_int8_accuracy_rows_come_from_the_int8_file(tiny_data, tmp_path, capsys):
     import onnx
 
-    from glissando.evaluate import evaluation_data_config
+    from glissando.evaluation.run import evaluation_data_config
     from glissando.train import load_config
     from glissando.train.data import build_dataset
     from glissando.weights import load_training_checkpoint

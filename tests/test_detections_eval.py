@@ -18,9 +18,9 @@ from glissando.categories import NOCS_CATEGORIES
 from glissando.data.fixtures import box_vertices, write_nocs_fixture
 from glissando.data.io import read_mask
 from glissando.data.nocs import REAL_K
-from glissando.detections import detection_results, open_folder, read_mrcnn_pickle
 from glissando.errors import UserError
-from glissando.evaluate import nocs_map_metrics, write_results_pickles
+from glissando.evaluation.detections import detection_results, open_folder, read_mrcnn_pickle
+from glissando.evaluation.results import nocs_map_metrics, write_results_pickles
 from glissando.predict_io import rle_encode
 
 REPO = Path(__file__).resolve().parents[1]

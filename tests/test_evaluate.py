@@ -13,14 +13,15 @@ import numpy as np
 import pytest
 
 from _synth_fixture import tiny_data_root, tiny_overrides
-from glissando.baseline import (
+from glissando.evaluation.baseline import (
     CategoryMeanBaseline,
     chordal_mean,
     crop_translation_params,
     decode_crop_translation,
 )
-from glissando.evaluate import aggregate, image_results
-from glissando.report import category_table, format_value, markdown_table
+from glissando.evaluation.records import aggregate
+from glissando.evaluation.report import category_table, format_value, markdown_table
+from glissando.evaluation.results import image_results
 
 tiny_data = pytest.fixture(scope="module")(tiny_data_root)
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -166,7 +167,8 @@ def test_image_results_follow_the_official_layout():
 
 
 def nocs_sample_names(root, split):
-    from glissando.data.registry import DatasetOptions, build_dataset
+    from glissando.data.options import DatasetOptions
+    from glissando.data.registry import build_dataset
 
     return build_dataset("nocs", root, split, DatasetOptions()).sample_names()
 
@@ -338,8 +340,8 @@ def test_evaluate_rejects_bad_arguments(tmp_path):
 
 
 def test_model_variant_names_the_switches_that_differ_from_the_paper():
+    from glissando.evaluation.report import model_variant
     from glissando.model import GlissandoConfig
-    from glissando.report import model_variant
 
     paper = GlissandoConfig.paper()
     assert model_variant(paper) == "Glissando-Net as in the paper, unmasked crops"
@@ -367,7 +369,7 @@ def test_model_variant_names_the_switches_that_differ_from_the_paper():
 def test_evaluate_exits_2_when_samples_were_skipped(tmp_path, capsys, monkeypatch):
     """The report of what could be read is kept, and the exit code says some samples were not
     (the skip-count-report rule for long jobs)."""
-    import glissando.evaluate as evaluate_module
+    import glissando.evaluation.run as evaluate_module
     from glissando.cli import main
 
     def fake_evaluate(checkpoint, data, split, out_dir, **kwargs):

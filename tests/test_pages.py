@@ -18,6 +18,7 @@ from PIL import Image, ImageDraw
 
 from _browser import browser, console_errors, requested_urls, screenshot
 from glissando import cli, pages
+from glissando.evaluation import pages as report_pages
 from glissando.model import GlissandoConfig, GlissandoNet
 from glissando.predict import ObjectPrediction
 from glissando.viz import box_corners
@@ -322,7 +323,7 @@ def test_report_page_loads_offline_with_tables_samples_and_error_plots(driver, t
         "| Glissando-Net | 1.81 |\n\n![qualitative](figures/qualitative.png)\n"
     )
     records = _records(np.random.default_rng(0))
-    page = pages.write_report_page(
+    page = report_pages.write_report_page(
         tmp_path / "report.html", tmp_path / "report.md", records, CATEGORIES[:3], records[:3]
     )
     text = page.read_text()
@@ -357,5 +358,5 @@ def test_report_page_skips_samples_without_points(tmp_path):
     records = _records(np.random.default_rng(1), count=2)
     for record in records:
         del record["points"]
-    text = pages.report_page(tmp_path / "report.md", records, CATEGORIES[:2], records)
+    text = report_pages.report_page(tmp_path / "report.md", records, CATEGORIES[:2], records)
     assert "glissando-sample-0" not in text and "glissando-errors" in text

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from _tiny_model import write_untrained_checkpoint
-from glissando import pix3d_eval
 from glissando.categories import PIX3D_CATEGORIES
 from glissando.data.fixtures import write_pix3d_fixture
-from glissando.evaluate import aggregate
-from glissando.report import pix3d_table
+from glissando.evaluation import pix3d as pix3d_eval
+from glissando.evaluation.records import aggregate
+from glissando.evaluation.report import pix3d_table
 
 REPO = Path(__file__).resolve().parents[1]
 CUBE = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
@@ -111,7 +111,8 @@ def test_evaluate_reports_table4_on_s1_and_s2(
     tmp_path, config_name, protocol, test_split, train_split
 ):
     from glissando.cli import main
-    from glissando.evaluate import evaluation_data_config, predict_dataset
+    from glissando.evaluation.inference import predict_dataset
+    from glissando.evaluation.run import evaluation_data_config
     from glissando.metrics import pix3d_chamfer
     from glissando.train.data import build_dataset
     from glissando.weights import load_training_checkpoint

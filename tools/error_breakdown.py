@@ -6,8 +6,8 @@ For a model with the auxiliary category head (``model.num_categories``), runs it
 ``glissando evaluate`` does: z = 0, no augmentation) and prints, per true category: the objects,
 the head's accuracy, the mean Chamfer x1000 over all objects / those the head got right / those it
 got wrong, the category-mean baseline's Chamfer x1000 on the same objects (the medoid training
-shape of the true category, `glissando.evaluate.category_mean_records`), and the confusion row
-(predicted categories). Means over the categories close the table, as in the report.
+shape of the true category, `glissando.evaluation.baseline.category_mean_records`), and the
+confusion row (predicted categories). Means over the categories close the table, as in the report.
 """
 
 from __future__ import annotations
@@ -18,12 +18,10 @@ from collections import Counter
 import numpy as np
 
 from glissando.categories import NOCS_CATEGORIES
-from glissando.evaluate import (
-    category_mean_records,
-    evaluation_data_config,
-    object_metrics,
-    predict_dataset,
-)
+from glissando.evaluation.baseline import category_mean_records
+from glissando.evaluation.inference import predict_dataset
+from glissando.evaluation.records import object_metrics
+from glissando.evaluation.run import evaluation_data_config
 from glissando.train.data import build_dataset
 from glissando.weights import load_training_checkpoint
 

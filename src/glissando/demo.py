@@ -119,7 +119,7 @@ def train_demo(config: dict, run_dir: Path, force: bool = False) -> dict:
 
 def evaluate_demo(run_dir: Path, data: Path, eval_dir: Path, force: bool = False) -> dict:
     """Stage 3: evaluate ``last.ckpt`` on camera_test (skipped when metrics.json exists)."""
-    from glissando.evaluate import evaluate
+    from glissando.evaluation.run import evaluate
 
     metrics_path = eval_dir / "metrics.json"
     if metrics_path.is_file() and not force:

@@ -1,4 +1,5 @@
-"""Interactive, self-contained HTML pages: a prediction page per image and the evaluation report.
+"""Interactive, self-contained HTML pages: a prediction page per image (the evaluation report's
+page, built from the same blocks: :mod:`glissando.evaluation.pages`).
 
 Every page inlines plotly's bundled JavaScript (``include_plotlyjs=True``) and its images as
 ``data:`` URIs, so it opens from disk in any browser with no network access and fetches nothing.
@@ -8,12 +9,11 @@ Every page inlines plotly's bundled JavaScript (``include_plotlyjs=True``) and i
   toggles per object), a rotatable 3-D view of the posed clouds in the camera frame with the
   camera frustum, and a table per object (category, quaternion ``xyzw``, ``t`` in metres, scale
   and metric size).
-- :func:`report_page` / :func:`write_report_page` (``glissando evaluate``): ``report.md``'s tables
-  and figures, the qualitative samples' prediction and ground truth side by side in 3-D (canonical
-  frame and camera frame), and per-category error distributions.
 
 The figure builders (:func:`overlay_figure`, :func:`camera_scene_figure`) are shared with the
-local web app (:mod:`glissando.app`).
+local web app (:mod:`glissando.app`), and the page's building blocks (:func:`html_document`,
+:func:`figure_div`, :func:`json_script`, :func:`png_data_uri`, :func:`rgb_strings`) with the
+evaluation report page (:mod:`glissando.evaluation.pages`).
 
 Conventions (``docs/conventions.md``): OpenCV camera frame in metres (x right, y down, z
 forward), pixel centres at integer coordinates, pose ``x_cam = s * R @ x_can + t``, NOCS
@@ -29,8 +29,7 @@ import base64
 import html
 import io
 import json
-import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +41,6 @@ __all__ = [
     "object_table_html",
     "prediction_page",
     "write_prediction_page",
-    "report_page",
-    "write_report_page",
     "OVERLAY_DIV_ID",
     "SCENE_DIV_ID",
 ]
@@ -54,10 +51,9 @@ SCENE_DIV_ID = "glissando-scene"
 #: ``id`` of the ``<script type="application/json">`` holding every object's pose dict.
 PREDICTIONS_JSON_ID = "glissando-predictions"
 
-_PLOTLY_CONFIG = {"displaylogo": False, "responsive": True, "scrollZoom": True}
+PLOTLY_CONFIG = {"displaylogo": False, "responsive": True, "scrollZoom": True}
 _BOX_COLOR = "rgb(255,220,0)"
 _AXIS_COLORS = ("rgb(230,30,30)", "rgb(30,200,30)", "rgb(40,90,255)")  # x, y, z as in viz
-_GT_COLOR = "rgb(120,120,120)"
 _NEAR_PLANE_M = 1e-3
 # Figures are drawn as their <div> is parsed; once the layout is final, fit them to their boxes.
 _RESIZE_SCRIPT = (
@@ -65,23 +61,6 @@ _RESIZE_SCRIPT = (
     " document.querySelectorAll('.js-plotly-plot').forEach(function (el) {"
     " Plotly.Plots.resize(el); }); });</script>"
 )
-# Each 3-D sample of the report is drawn when it nears the viewport: a page of a dozen WebGL
-# scenes would otherwise take many seconds to open on a CPU-only browser.
-_LAZY_SCRIPT = """<script>(function () {
-  var config = %s;
-  function draw(el) {
-    var spec = JSON.parse(document.getElementById(el.dataset.figure).textContent);
-    Plotly.newPlot(el, spec.data, spec.layout, config);
-  }
-  var boxes = document.querySelectorAll("[data-figure]");
-  if (!("IntersectionObserver" in window)) { boxes.forEach(draw); return; }
-  var observer = new IntersectionObserver(function (entries) {
-    entries.forEach(function (entry) {
-      if (entry.isIntersecting) { observer.unobserve(entry.target); draw(entry.target); }
-    });
-  }, {rootMargin: "200px"});
-  boxes.forEach(function (el) { observer.observe(el); });
-})();</script>"""
 _STYLE = """
 body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 1.2em; color: #222; }
 h1 { font-size: 1.35em; } h2 { font-size: 1.15em; margin-top: 1.6em; }
@@ -103,17 +82,17 @@ img { max-width: 100%; }
 # small helpers
 
 
-def _plotly():
+def plotly_graph_objects():
     import plotly.graph_objects as go
 
     return go
 
 
-def _rgb_strings(colors: np.ndarray) -> list[str]:
+def rgb_strings(colors: np.ndarray) -> list[str]:
     return [f"rgb({r},{g},{b})" for r, g, b in np.asarray(colors, dtype=np.uint8).tolist()]
 
 
-def _png_data_uri(image_u8: np.ndarray) -> str:
+def png_data_uri(image_u8: np.ndarray) -> str:
     from PIL import Image
 
     buffer = io.BytesIO()
@@ -191,12 +170,12 @@ def overlay_figure(image, K, predictions: Sequence) -> Any:
     from glissando.predict import check_intrinsics
     from glissando.viz import nocs_colors
 
-    go = _plotly()
+    go = plotly_graph_objects()
     image_u8 = _as_image_u8(image)
     K = check_intrinsics(K)
     height, width = image_u8.shape[:2]
     fig = go.Figure()
-    fig.add_trace(go.Image(source=_png_data_uri(image_u8), x0=0, dx=1, y0=0, dy=1, name="image"))
+    fig.add_trace(go.Image(source=png_data_uri(image_u8), x0=0, dx=1, y0=0, dy=1, name="image"))
     for prediction in predictions:
         label = _object_label(prediction)
         points = np.asarray(prediction.points_camera, dtype=np.float64)
@@ -208,7 +187,7 @@ def overlay_figure(image, K, predictions: Sequence) -> Any:
                 x=uv[:, 0],
                 y=uv[:, 1],
                 mode="markers",
-                marker=dict(size=3, color=_rgb_strings(colors)),
+                marker=dict(size=3, color=rgb_strings(colors)),
                 name=label,
                 legendgroup=str(prediction.index),
                 hovertemplate="u %{x:.1f}, v %{y:.1f}<extra>" + html.escape(label) + "</extra>",
@@ -281,7 +260,7 @@ def camera_scene_figure(K, image_hw: tuple[int, int], predictions: Sequence) -> 
     from glissando.predict import check_intrinsics
     from glissando.viz import nocs_colors
 
-    go = _plotly()
+    go = plotly_graph_objects()
     K = check_intrinsics(K)
     fig = go.Figure()
     depths = [float(np.max(p.points_camera[:, 2])) for p in predictions if len(p.points_camera)]
@@ -301,7 +280,7 @@ def camera_scene_figure(K, image_hw: tuple[int, int], predictions: Sequence) -> 
                 y=points[:, 1],
                 z=points[:, 2],
                 mode="markers",
-                marker=dict(size=2, color=_rgb_strings(nocs_colors(prediction.points_canonical))),
+                marker=dict(size=2, color=rgb_strings(nocs_colors(prediction.points_canonical))),
                 name=label,
                 legendgroup=str(prediction.index),
                 hovertemplate="x %{x:.3f}, y %{y:.3f}, z %{z:.3f} m<extra>"
@@ -378,17 +357,17 @@ def object_table_html(predictions: Sequence) -> str:
     )
 
 
-def _figure_div(fig, div_id: str, include_js: bool) -> str:
+def figure_div(fig, div_id: str, include_js: bool) -> str:
     return fig.to_html(
         full_html=False,
         include_plotlyjs=include_js,
         div_id=div_id,
-        config=_PLOTLY_CONFIG,
+        config=PLOTLY_CONFIG,
         default_height="100%",
     )
 
 
-def _document(title: str, body: str) -> str:
+def html_document(title: str, body: str) -> str:
     return (
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
         f"<title>{html.escape(title)}</title>"
@@ -397,7 +376,7 @@ def _document(title: str, body: str) -> str:
     )
 
 
-def _json_script(element_id: str, payload: Any) -> str:
+def json_script(element_id: str, payload: Any) -> str:
     text = json.dumps(payload).replace("</", "<\\/")  # cannot close the script element
     return f'<script type="application/json" id="{element_id}">{text}</script>'
 
@@ -422,8 +401,8 @@ def prediction_page(image, K, predictions: Sequence, title: str = "Glissando pre
     image_u8 = _as_image_u8(image)
     K = check_intrinsics(K)
     height, width = image_u8.shape[:2]
-    overlay = _figure_div(overlay_figure(image_u8, K, predictions), OVERLAY_DIV_ID, True)
-    scene = _figure_div(
+    overlay = figure_div(overlay_figure(image_u8, K, predictions), OVERLAY_DIV_ID, True)
+    scene = figure_div(
         camera_scene_figure(K, (height, width), predictions), SCENE_DIV_ID, include_js=False
     )
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -440,9 +419,9 @@ def prediction_page(image, K, predictions: Sequence, title: str = "Glissando pre
         f'<div class="panel">{scene}</div></div>'
         "<h2>Objects</h2>"
         + object_table_html(predictions)
-        + _json_script(PREDICTIONS_JSON_ID, [p.pose_dict() for p in predictions])
+        + json_script(PREDICTIONS_JSON_ID, [p.pose_dict() for p in predictions])
     )
-    return _document(title, body)
+    return html_document(title, body)
 
 
 def write_prediction_page(
@@ -455,238 +434,6 @@ def write_prediction_page(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = prediction_page(image, K, predictions, title=title)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(text, encoding="utf-8")
-    partial.replace(path)
-    return path
-
-
-# ------------------------------------------------------------------------------------------------
-# evaluation report page
-
-#: Per-object errors plotted per category: (record key, axis title).
-ERROR_PLOTS = (
-    ("chamfer_x1000", "Chamfer x1000"),
-    ("rot_err_deg", "rotation error (deg)"),
-    ("trans_err_cm", "translation error (cm)"),
-    ("scale_err_pct", "scale error (%)"),
-)
-
-
-def _markdown_html(markdown_text: str, base: Path) -> str:
-    """``report.md`` as HTML, its local figure files inlined as ``data:`` URIs."""
-    import markdown
-
-    text = markdown.markdown(markdown_text, extensions=["tables"])
-
-    def inline(match: re.Match) -> str:
-        source = match.group(1)
-        file = base / source
-        if source.startswith("data:") or not file.is_file():
-            return match.group(0)
-        kind = "png" if file.suffix.lower() == ".png" else file.suffix.lower().lstrip(".")
-        data = base64.b64encode(file.read_bytes()).decode("ascii")
-        return f'src="data:image/{kind};base64,{data}"'
-
-    return re.sub(r'src="([^"]+)"', inline, text)
-
-
-def error_figure(records: Sequence[Mapping[str, Any]], categories: Sequence[str]) -> Any | None:
-    """Per-category box plots (every object shown as a point) of the per-object errors in
-    :data:`ERROR_PLOTS` that the records have; None when they have none."""
-    from plotly.colors import qualitative
-    from plotly.subplots import make_subplots
-
-    go = _plotly()
-    palette = qualitative.Plotly
-    present = [(k, t) for k, t in ERROR_PLOTS if any(k in r for r in records)]
-    if not present:
-        return None
-    columns = 2
-    rows = (len(present) + 1) // columns
-    fig = make_subplots(rows=rows, cols=columns, subplot_titles=[t for _, t in present])
-    for i, (key, axis_title) in enumerate(present):
-        row, col = i // columns + 1, i % columns + 1
-        for index, category in enumerate(categories):
-            color = palette[index % len(palette)]  # one colour per category in every panel
-            values = [
-                float(r[key])
-                for r in records
-                if r["category"] == category and key in r and np.isfinite(r[key])
-            ]
-            if not values:
-                continue
-            fig.add_trace(
-                go.Box(
-                    y=values,
-                    name=category,
-                    boxpoints="all",
-                    jitter=0.4,
-                    pointpos=0,
-                    marker=dict(size=3, color=color),
-                    line=dict(color=color),
-                    showlegend=False,
-                    hovertemplate=f"{category}: %{{y:.2f}}<extra>{axis_title}</extra>",
-                ),
-                row=row,
-                col=col,
-            )
-        fig.update_yaxes(title_text=axis_title, row=row, col=col)
-    fig.update_layout(height=380 * rows, margin=dict(l=60, r=20, t=50, b=40))
-    return fig
-
-
-def _sample_figure(record: Mapping[str, Any]) -> Any:
-    """One qualitative sample: its input crop, ground truth and prediction side by side in the
-    canonical frame, and both posed in the camera frame (ground truth grey)."""
-    from plotly.subplots import make_subplots
-
-    from glissando.report import to_uint8_image
-    from glissando.viz import nocs_colors
-
-    go = _plotly()
-    fig = make_subplots(
-        rows=1,
-        cols=3,
-        column_widths=[0.22, 0.39, 0.39],
-        specs=[[{"type": "xy"}, {"type": "scene"}, {"type": "scene"}]],
-        subplot_titles=[
-            "input crop",
-            "canonical frame: ground truth | prediction",
-            "camera frame (m): ground truth (grey), prediction",
-        ],
-    )
-    crop = to_uint8_image(record["image"])
-    fig.add_trace(go.Image(source=_png_data_uri(crop), name="crop"), row=1, col=1)
-    gt = np.asarray(record["points"], dtype=np.float64)
-    pred = np.asarray(record["pred_points"], dtype=np.float64)
-    # Side by side: the ground truth 0.6 left of the origin, the prediction 0.6 right (the
-    # canonical clouds fit in [-0.5, 0.5]^3).
-    offset = np.array([0.6, 0.0, 0.0])
-    for points, shift, name in ((gt, -offset, "ground truth"), (pred, offset, "prediction")):
-        moved = points + shift
-        fig.add_trace(
-            go.Scatter3d(
-                x=moved[:, 0],
-                y=moved[:, 1],
-                z=moved[:, 2],
-                mode="markers",
-                marker=dict(size=2, color=_rgb_strings(nocs_colors(points))),
-                name=f"{name} (canonical)",
-                showlegend=False,
-                hovertemplate=f"{name}<extra></extra>",
-            ),
-            row=1,
-            col=2,
-        )
-    posed = (
-        ("ground truth", gt, record["R"], record["t"], record["s"], _GT_COLOR),
-        ("prediction", pred, record["R_pred"], record["t_pred"], record["s_pred"], None),
-    )
-    for name, points, R, t, s, color in posed:
-        camera = float(s) * points @ np.asarray(R, dtype=np.float64).T + np.asarray(t)
-        colors = color if color is not None else _rgb_strings(nocs_colors(points))
-        fig.add_trace(
-            go.Scatter3d(
-                x=camera[:, 0],
-                y=camera[:, 1],
-                z=camera[:, 2],
-                mode="markers",
-                marker=dict(size=2, color=colors),
-                name=name,
-                showlegend=False,
-                hovertemplate=f"{name}: x %{{x:.3f}}, y %{{y:.3f}}, z %{{z:.3f}} m<extra></extra>",
-            ),
-            row=1,
-            col=3,
-        )
-    view = dict(up=dict(x=0, y=-1, z=0), eye=dict(x=0.3, y=-0.5, z=-1.7))
-    fig.update_layout(
-        scene=dict(aspectmode="data", camera=view),
-        scene2=dict(aspectmode="data", camera=view),
-        margin=dict(l=10, r=10, t=40, b=10),
-        title=None,
-    )
-    fig.update_xaxes(visible=False, row=1, col=1)
-    fig.update_yaxes(visible=False, scaleanchor="x", row=1, col=1)
-    return fig
-
-
-def _sample_caption(record: Mapping[str, Any]) -> str:
-    parts = [str(record["category"])]
-    for key, text, digits in (
-        ("chamfer_x1000", "Chamfer x1000", 2),
-        ("rot_err_deg", "rotation error (deg)", 1),
-        ("trans_err_cm", "translation error (cm)", 1),
-        ("scale_err_pct", "scale error (%)", 1),
-    ):
-        if key in record:
-            parts.append(f"{text} {float(record[key]):.{digits}f}")
-    return ", ".join(parts)
-
-
-def report_page(
-    report_md: str | Path,
-    records: Sequence[Mapping[str, Any]],
-    categories: Sequence[str],
-    samples: Sequence[Mapping[str, Any]] = (),
-    title: str = "Glissando evaluation",
-) -> str:
-    """The evaluation report as one self-contained HTML page.
-
-    Args:
-        report_md: ``report.md`` (its tables and figures, which are inlined).
-        records: per-object evaluation records (:func:`glissando.evaluate.object_metrics` adds the
-            errors): ``category`` and any of :data:`ERROR_PLOTS`.
-        categories: the categories in table order.
-        samples: qualitative records, each with ``image (3, h, w)`` float, ground truth
-            ``points``, ``R``, ``t``, ``s`` and prediction ``pred_points``, ``R_pred``,
-            ``t_pred``, ``s_pred``; those without points are skipped.
-        title: page title.
-    """
-    from plotly.offline import get_plotlyjs
-
-    report_md = Path(report_md)
-    parts = [_markdown_html(report_md.read_text(encoding="utf-8"), report_md.parent)]
-    drawn = [r for r in samples if "points" in r and "pred_points" in r and "image" in r]
-    errors = error_figure(records, categories)
-    if errors is not None or drawn:
-        parts.insert(0, f"<script>{get_plotlyjs()}</script>")
-    if errors is not None:
-        parts.append(
-            '<h2>Per-category errors (interactive)</h2><p class="note">Every evaluated object '
-            "is a point; boxes show the quartiles per category.</p>"
-            f'<div style="height:{errors.layout.height}px">'
-            f"{_figure_div(errors, 'glissando-errors', include_js=False)}</div>"
-        )
-    if drawn:
-        parts.append(
-            '<h2>Qualitative samples in 3-D (interactive)</h2><p class="note">Ground truth and '
-            "prediction side by side in the canonical frame (NOCS colours; ground truth left), "
-            "and both posed in the camera frame (ground truth grey, prediction in NOCS colours). "
-            "Drag to rotate, scroll to zoom. Each sample is drawn when it scrolls into view.</p>"
-        )
-        for i, record in enumerate(drawn):
-            key = f"glissando-sample-{i}"
-            parts.append(
-                f"<h3>{i + 1}. {html.escape(_sample_caption(record))}</h3>"
-                f'<div class="sample" id="{key}" data-figure="{key}-figure"></div>'
-                + _json_script(f"{key}-figure", json.loads(_sample_figure(record).to_json()))
-            )
-        parts.append(_LAZY_SCRIPT % json.dumps(_PLOTLY_CONFIG))
-    return _document(title, "\n".join(parts))
-
-
-def write_report_page(
-    path: str | Path,
-    report_md: str | Path,
-    records: Sequence[Mapping[str, Any]],
-    categories: Sequence[str],
-    samples: Sequence[Mapping[str, Any]] = (),
-) -> Path:
-    """Write :func:`report_page` to ``path`` (complete or absent: temporary name, then rename)."""
-    path = Path(path)
-    text = report_page(report_md, records, categories, samples)
     partial = path.with_name(path.name + ".partial")
     partial.write_text(text, encoding="utf-8")
     partial.replace(path)

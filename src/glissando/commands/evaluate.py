@@ -80,7 +80,7 @@ def register(subparsers) -> None:
 def _train_split(value: str | None) -> str | None:
     """``--train-split``: None (not given) -> the checkpoint's training splits; 'none' -> no
     category-mean baseline."""
-    from glissando.evaluate import TRAINING_SPLITS
+    from glissando.evaluation.run import TRAINING_SPLITS
 
     if value is None:
         return TRAINING_SPLITS
@@ -92,7 +92,7 @@ def run(args) -> int:
 
     from glissando.devices import resolve_device
     from glissando.errors import UserError
-    from glissando.evaluate import evaluate
+    from glissando.evaluation.run import evaluate
     from glissando.outputs import check_fresh, staged_dir
 
     if args.batch_size < 1:

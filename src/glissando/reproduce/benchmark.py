@@ -27,7 +27,7 @@ BENCHMARK_DATA: Mapping[str, Any] = DEMO_DATA
 BASE_CONFIG = "reproduce/base.yaml"
 TRAIN_SPLIT = "camera_train"
 TEST_SPLIT = "camera_test"  # held-out instances
-#: The test metrics a record keeps (``glissando.evaluate.OBJECT_METRICS`` names).
+#: The test metrics a record keeps (``glissando.evaluation.records.OBJECT_METRICS`` names).
 RECORD_METRICS = (
     "chamfer_x1000",
     "acc_10deg10cm",

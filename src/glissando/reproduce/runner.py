@@ -372,7 +372,7 @@ def _train(config: dict, run_dir: Path, say) -> dict:
 
 
 def _evaluate(checkpoint: Path, data: Path, eval_dir: Path, spec: RunSpec, baseline: bool):
-    from glissando.evaluate import evaluate
+    from glissando.evaluation.run import evaluate
 
     metrics_path = eval_dir / "metrics.json"
     if metrics_path.is_file():

@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from glissando.errors import UserError
+from glissando.evaluation.report import format_value, markdown_table
 from glissando.outputs import atomic_write_text
-from glissando.report import format_value, markdown_table
 from glissando.reproduce.benchmark import (
     BASE_LATENT,
     BASELINE_ID,
@@ -391,7 +391,7 @@ def _category_stat(runs: Sequence[Mapping], category: str) -> Stat | None:
 
 
 def _occlusion_section(runs: Mapping[str, list[Mapping]]) -> list[str]:
-    from glissando.report import OCCLUSION_COLUMNS, PAPER_OCCLUSION
+    from glissando.evaluation.report import OCCLUSION_COLUMNS, PAPER_OCCLUSION
 
     full = [r for r in runs.get("full", []) if r.get("occlusion")]
     lines = ["#### Occlusion study of the full model (paper Table 7)", ""]

@@ -120,7 +120,7 @@ def _means(values: Mapping[str, float | None]) -> dict[str, Any]:
 
 
 def table4_row(per_category: Mapping[str, Mapping[str, float]]) -> dict[str, Any]:
-    """One method's Table 4 row from its ``evaluate.aggregate`` result: ``{category: mean or
+    """One method's Table 4 row from its ``records.aggregate`` result: ``{category: mean or
     None, ..., "mean_9", "mean_7", "mean_9_categories", "mean_7_categories"}``."""
     values = {c: per_category.get(c, {}).get(METRIC) for c in TABLE4_CATEGORIES}
     return {**values, **_means(values)}

@@ -36,6 +36,15 @@ import numpy as np
 
 from glissando.categories import NOCS_CATEGORIES
 from glissando.errors import UserError
+from glissando.evaluation.records import records_by_image
+from glissando.evaluation.results import (
+    cloud_extents,
+    ground_truth_arrays,
+    nocs_map_metrics,
+    srt_matrix,
+    write_results_pickles,
+    yxyx_box,
+)
 from glissando.predict_io import Detection
 
 #: NOCS split -> the folder under the dataset root where ``glissando data add`` puts SPD's
@@ -210,25 +219,19 @@ def detection_results(
     Args:
         predictor: a :class:`glissando.predict.Predictor` (anything with its ``predict(image, K,
             masks=..., categories=..., scores=...)`` and ``categories``).
-        records: the ground-truth-mask evaluation's records (:func:`glissando.evaluate.
-            predict_dataset`): the ground truth of each image (every object of the image).
+        records: the ground-truth-mask evaluation's records (:func:`glissando.evaluation.
+            inference.predict_dataset`): the ground truth of each image (every object of the image).
         images: ``{image_id: (colour image path, K (3, 3))}``.
         source: the detections (:func:`open_folder`).
     Returns:
         ``(results, counts)``: one dict per image in the official results-pickle layout
-        (:func:`glissando.evaluate.image_results`'s keys; one prediction per usable detection
-        with the detector's class and score; ``pred_bboxes`` the crop boxes [y1,x1,y2,x2]) and
+        (:func:`glissando.evaluation.results.image_results`'s keys; one prediction per usable
+        detection with the detector's class and score; ``pred_bboxes`` the crop boxes
+        [y1,x1,y2,x2]) and
         ``{"images", "detections", "predicted", "left_out": {reason: n}, "bad_files": [{"file",
         "reason"}]}``. An image whose file is missing or bad keeps its ground truth with no
         prediction (its objects count as missed) and is counted.
     """
-    from glissando.evaluate import (
-        cloud_extents,
-        ground_truth_arrays,
-        records_by_image,
-        srt_matrix,
-        yxyx_box,
-    )
     from glissando.predict import load_image
 
     model_categories = list(getattr(predictor, "categories", []) or [])
@@ -307,3 +310,47 @@ def detection_results(
         "bad_files": bad_files,
     }
     return results, counts
+
+
+def detection_source(detections, dataset_name: str, data_root, split: str):
+    """The :class:`DetectionFolder` of ``evaluate(detections=...)`` (None
+    when not asked for), resolved before anything is written."""
+    if detections is None or detections is False:
+        return None
+    if dataset_name != "nocs":
+        raise UserError(
+            f"--detections: detection-based evaluation is the NOCS (REAL275 / CAMERA) protocol; "
+            f"this checkpoint's dataset is {dataset_name}"
+        )
+    folder = default_folder(data_root, split) if detections is True else detections
+    return open_folder(folder)
+
+
+def detection_section(
+    model, hparams, dataset, records, source, out_dir, split, batch_size, device
+) -> dict:
+    """The detection protocol (this module): per-image results pickles in
+    ``out_dir/results_detections`` and the ``detections`` section of metrics.json."""
+    from glissando.data.registry import base_datasets
+    from glissando.predict import Predictor
+
+    images = {}
+    for part in base_datasets(dataset):
+        for record in part.records:
+            images[record["image"]] = (
+                Path(part.root) / f"{record['image']}_color.png",
+                np.asarray(record["K"], dtype=np.float64),
+            )
+    predictor = Predictor(model, hparams, device=device, batch_size=batch_size)
+    results, counts = detection_results(predictor, records, images, source)
+    folder = "results_detections"
+    write_results_pickles(results, out_dir / folder, split)
+    return {
+        "protocol": "Mask R-CNN detections (the peers' protocol): crops from the detected "
+        "masks, the detector's classes and scores, false positives included",
+        "source": str(source.folder),
+        "format": source.format,
+        "results": folder,
+        **counts,
+        "nocs_map": {"Glissando-Net": nocs_map_metrics(results)},
+    }

@@ -12,12 +12,17 @@ test crop with its ``K_crop``.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from glissando.errors import UserError
+from glissando.evaluation.inference import PREDICTION_KEYS
+from glissando.evaluation.records import OBJECT_METRICS, object_metrics
+
+#: The keys of a record that come from the model (dropped from the baseline's records).
+MODEL_KEYS = frozenset(("image", *PREDICTION_KEYS, *OBJECT_METRICS))
 
 
 def chordal_mean(rotations: np.ndarray) -> np.ndarray:
@@ -126,3 +131,26 @@ class CategoryMeanBaseline:
             "t_pred": decode_crop_translation(self.crop_params[category], K_crop, image_size),
             "s_pred": float(math.exp(self.log_scales[category])),
         }
+
+
+def category_mean_records(train_set, records: Sequence[Mapping[str, Any]]) -> list[dict]:
+    """The category-mean baseline, fitted on up to 600 objects of ``train_set``, in place of
+    the model in ``records`` (from `predict_dataset`, the first with its ``image``), scored by
+    `object_metrics`."""
+    mean = CategoryMeanBaseline().fit(train_set, max_samples=600)
+    H, W = records[0]["image"].shape[-2:] if "image" in records[0] else (0, 0)
+    mean_records = baseline_records(mean, records, (int(W), int(H)))
+    object_metrics(mean_records)
+    return mean_records
+
+
+def baseline_records(baseline, records: Sequence[Mapping[str, Any]], image_size_wh) -> list[dict]:
+    """Ground truth of ``records`` with the predictions of ``baseline`` (a fitted
+    :class:`CategoryMeanBaseline`) in place of the model's."""
+    out = []
+    for record in records:
+        # Ground truth only: nothing the model predicted, nor a metric computed from it.
+        row = {k: v for k, v in record.items() if k not in MODEL_KEYS}
+        row.update(baseline.predict({**record, "image_size": image_size_wh}))
+        out.append(row)
+    return out
