@@ -51,7 +51,7 @@ def main() -> int:
 
     import torch
 
-    from glissando.data import nocs
+    from glissando.data import nocs_index
     from glissando.data.nocs import NOCSDataset
     from glissando.data.schema import SkipBadSamples, skip_bad_collate
 
@@ -60,7 +60,7 @@ def main() -> int:
         root = Path(tmp) / "data"
         source = _make_data(root)
         index_start = time.perf_counter()
-        index = nocs.build_index(
+        index = nocs_index.build_index(
             root, "camera_train", use_cache=False, num_workers=1, progress=False
         )
         index_ms = (time.perf_counter() - index_start) / max(index["num_images"], 1) * 1000

@@ -12,10 +12,11 @@ from PIL import Image
 
 from _crop_checks import mask_hit_fraction
 from glissando import geometry
-from glissando.data import nocs
+from glissando.data import nocs_index, nocs_layout
 from glissando.data.crops import crop_and_resize_u8
 from glissando.data.fixtures import render_boxes, write_nocs_fixture
-from glissando.data.nocs import NOCSDataset, build_index
+from glissando.data.nocs import NOCSDataset
+from glissando.data.nocs_index import build_index
 from glissando.data.schema import SampleError, SkipBadSamples, collate, skip_bad_collate
 from glissando.errors import UserError
 
@@ -40,7 +41,7 @@ def _angle(R1, R2):
 def test_derived_poses_match_rendered_truth(fixture_root, split, tmp_path):
     root, truth = fixture_root
     index = build_index(root, split, cache=tmp_path, progress=False, num_workers=2)
-    expected = [t for t in truth if t["image"].startswith(nocs.SPLITS[split].images)]
+    expected = [t for t in truth if t["image"].startswith(nocs_layout.SPLITS[split].images)]
     assert index["problems"] == []
     assert len(index["instances"]) == len(expected)
     by_key = _truth_map(truth)
@@ -69,7 +70,7 @@ def test_crops_project_the_cloud_onto_the_mask(fixture_root, tmp_path):
             sample = dataset[i]
             record = dataset.records[i]
             true = by_key[(record["image"], record["instance_id"])]
-            K = nocs.CAMERA_K if split.startswith("camera") else nocs.REAL_K
+            K = nocs_layout.CAMERA_K if split.startswith("camera") else nocs_layout.REAL_K
             _, _, alone = render_boxes([{**true, "id": 1}], K, (640, 480))
             if (alone > 0).sum() != record["mask_pixels"]:
                 continue  # occluded by another box: not a clean check
@@ -111,7 +112,7 @@ def test_index_cache_is_reused_and_invalidated(fixture_root, tmp_path, monkeypat
     def no_scan(*args, **kwargs):
         raise AssertionError("the cached index should have been used")
 
-    monkeypatch.setattr(nocs, "_scan", no_scan)
+    monkeypatch.setattr(nocs_index, "_scan", no_scan)
     assert build_index(copy, "camera_train", cache=tmp_path / "c", progress=False) == first
     meta = copy / "CAMERA/train/00000/0001_meta.txt"
     meta.write_text(meta.read_text().splitlines()[0] + "\n")  # drop two instances
@@ -157,7 +158,11 @@ def test_spd_filter_drops_instances_with_little_depth(fixture_root, tmp_path):
     Image.fromarray(depth).save(depth_path)
     on = build_index(copy, "camera_train", use_cache=False, progress=False)
     off = build_index(
-        copy, "camera_train", nocs.IndexOptions(spd_filter=False), use_cache=False, progress=False
+        copy,
+        "camera_train",
+        nocs_layout.IndexOptions(spd_filter=False),
+        use_cache=False,
+        progress=False,
     )
     assert on["dropped"]["fewer than 64 valid-depth pixels"] == 1
     assert len(off["instances"]) == len(on["instances"]) + 1
@@ -391,7 +396,7 @@ def test_spd_labels_and_val_handle_visibility(tmp_path):
     off = build_index(
         tmp_path,
         "camera_val",
-        nocs.IndexOptions(use_spd_labels=False),
+        nocs_layout.IndexOptions(use_spd_labels=False),
         use_cache=False,
         progress=False,
     )

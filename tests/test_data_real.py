@@ -26,7 +26,7 @@ CAMERA_K = np.array([[577.5, 0, 319.5], [0, 577.5, 239.5], [0, 0, 1]])
 
 @pytest.fixture(scope="module")
 def indexes(tmp_path_factory):
-    from glissando.data.nocs import build_index
+    from glissando.data.nocs_index import build_index
 
     cache = tmp_path_factory.mktemp("cache")
     return {

@@ -17,7 +17,7 @@ from _tiny_model import write_untrained_checkpoint
 from glissando.categories import NOCS_CATEGORIES
 from glissando.data.fixtures import box_vertices, write_nocs_fixture
 from glissando.data.io import read_mask
-from glissando.data.nocs import REAL_K
+from glissando.data.nocs_layout import REAL_K
 from glissando.errors import UserError
 from glissando.evaluation.detections import detection_results, open_folder, read_mrcnn_pickle
 from glissando.evaluation.results import nocs_map_metrics, write_results_pickles

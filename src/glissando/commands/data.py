@@ -69,7 +69,8 @@ def _no_action(parser) -> int:
 
 
 def _check_nocs(args) -> dict:
-    from glissando.data.nocs import SPLITS, build_index, split_layout
+    from glissando.data.nocs_index import build_index
+    from glissando.data.nocs_layout import SPLITS, split_layout
     from glissando.errors import UserError
 
     root = args.root
@@ -302,7 +303,7 @@ def _check_after_download(args) -> int:
     from pathlib import Path
 
     from glissando.cli import build_parser
-    from glissando.data.nocs import SPLITS
+    from glissando.data.nocs_layout import SPLITS
 
     if args.dataset == "nocs" and not any(
         (Path(args.root) / layout.images).is_dir() for layout in SPLITS.values()

@@ -130,7 +130,7 @@ def write_nocs_fixture(
     Returns a list of ``{"image", "instance_id", "category", "class_id", "R", "t", "s",
     "extents", "model"}`` (image relative to root without ``_color.png``).
     """
-    from glissando.data.nocs import CAMERA_K, REAL_K
+    from glissando.data.nocs_layout import CAMERA_K, REAL_K
 
     if kind not in ("camera", "real"):
         raise ValueError(f"kind must be 'camera' or 'real', got {kind!r}")

@@ -41,13 +41,13 @@ class DatasetSpec:
 
 def _registry() -> dict[str, DatasetSpec]:
     # Imported here: the loaders import torch; importing glissando.data must not.
-    from glissando.data import nocs, objectron, pix3d
+    from glissando.data import nocs, nocs_layout, objectron, pix3d
 
     return {
         "nocs": DatasetSpec(
             "nocs",
             nocs.build_nocs_dataset,
-            tuple(nocs.SPLITS),
+            tuple(nocs_layout.SPLITS),
             True,
             "NOCS CAMERA / REAL275 layout (also the synthetic generator's output)",
         ),
