@@ -58,7 +58,10 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("training", ("glissando.train",)),
     ("evaluation: inference", ("glissando.evaluation.inference",)),
     ("evaluation: records", ("glissando.evaluation.records",)),
-    ("evaluation: results pickles", ("glissando.evaluation.results",)),
+    (
+        "evaluation: results pickles",
+        ("glissando.evaluation.nocs_map", "glissando.evaluation.results"),
+    ),
     (
         "evaluation: protocols",
         (

@@ -13,6 +13,7 @@ from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
 from glissando import metrics as M
+from glissando.evaluation import nocs_map as NM
 from glissando.geometry import compose_srt, rotation_y
 
 CAMERA_ID, LAPTOP_ID, BOTTLE_ID, MUG_ID = 3, 5, 1, 6
@@ -200,23 +201,23 @@ def _exact_iou_halfspaces(RT_1, RT_2, s1, s2):
 def test_iou_hand_cases():
     I = srt()
     # Identical non-cube boxes: 1.0 for both.
-    assert M.iou_3d_legacy(I, I, EXTENTS, EXTENTS) == pytest.approx(1.0)
-    assert M.iou_3d(I, I, EXTENTS, EXTENTS) == pytest.approx(1.0)
+    assert NM.iou_3d_legacy(I, I, EXTENTS, EXTENTS) == pytest.approx(1.0)
+    assert NM.iou_3d(I, I, EXTENTS, EXTENTS) == pytest.approx(1.0)
     # 0.1 m shift along x of a 0.3 x 0.5 x 0.3 box: 0.2/0.3 overlap -> exact IoU 0.2/0.4 = 0.5;
     # the legacy value is 0.289 (docs/formats.md 1.7).
     shifted = srt((0.1, 0, 0))
-    assert M.iou_3d(shifted, I, EXTENTS, EXTENTS) == pytest.approx(0.5, abs=1e-12)
-    assert M.iou_3d_legacy(shifted, I, EXTENTS, EXTENTS) == pytest.approx(0.289, abs=5e-4)
+    assert NM.iou_3d(shifted, I, EXTENTS, EXTENTS) == pytest.approx(0.5, abs=1e-12)
+    assert NM.iou_3d_legacy(shifted, I, EXTENTS, EXTENTS) == pytest.approx(0.289, abs=5e-4)
     # Identical cubes at the origin: every corner's x, y, z span is 0 -> 0/0 = NaN (official).
     cube = np.full(3, 0.3)
-    assert math.isnan(M.iou_3d_legacy(I, I, cube, cube))
-    assert M.iou_3d(I, I, cube, cube) == pytest.approx(1.0)
+    assert math.isnan(NM.iou_3d_legacy(I, I, cube, cube))
+    assert NM.iou_3d(I, I, cube, cube) == pytest.approx(1.0)
     # Nested, disjoint and touching boxes (exact).
-    assert M.iou_3d(I, I, EXTENTS / 2, EXTENTS) == pytest.approx(1 / 8)
-    assert M.iou_3d(srt((1, 0, 0)), I, EXTENTS, EXTENTS) == 0.0
-    assert M.iou_3d(srt((0.3, 0, 0)), I, EXTENTS, EXTENTS) == pytest.approx(0.0, abs=1e-12)
+    assert NM.iou_3d(I, I, EXTENTS / 2, EXTENTS) == pytest.approx(1 / 8)
+    assert NM.iou_3d(srt((1, 0, 0)), I, EXTENTS, EXTENTS) == 0.0
+    assert NM.iou_3d(srt((0.3, 0, 0)), I, EXTENTS, EXTENTS) == pytest.approx(0.0, abs=1e-12)
     # The sRT scale makes the box metric: a twice-scaled box holds the unit one: 1/8.
-    assert M.iou_3d(srt(s=2.0), I, EXTENTS, EXTENTS) == pytest.approx(1 / 8)
+    assert NM.iou_3d(srt(s=2.0), I, EXTENTS, EXTENTS) == pytest.approx(1 / 8)
 
 
 def test_iou_symmetric_takes_best_rotation_about_y():
@@ -225,10 +226,10 @@ def test_iou_symmetric_takes_best_rotation_about_y():
     # search (the 20 steps are 18 deg apart; step 15 turns it back by 270 deg = -90 deg).
     ext = np.array([0.3, 0.5, 0.2])
     pred = srt((0, 0, 1), R=rotation_y(np.pi / 2))
-    plain = M.iou_3d(pred, gt, ext, ext)
+    plain = NM.iou_3d(pred, gt, ext, ext)
     assert plain < 0.7
-    assert M.iou_3d(pred, gt, ext, ext, symmetric=True) == pytest.approx(1.0)
-    assert M.iou_3d_legacy(pred, gt, ext, ext, symmetric=True) >= M.iou_3d_legacy(
+    assert NM.iou_3d(pred, gt, ext, ext, symmetric=True) == pytest.approx(1.0)
+    assert NM.iou_3d_legacy(pred, gt, ext, ext, symmetric=True) >= NM.iou_3d_legacy(
         pred, gt, ext, ext
     )
 
@@ -244,12 +245,12 @@ def test_exact_iou_matches_halfspace_twin_and_is_symmetric():
         t2 = t1 + rng.normal(scale=0.15 if trial % 2 == 0 else 0.02, size=3)
         e1, e2 = rng.uniform(0.1, 0.6, 3), rng.uniform(0.1, 0.6, 3)
         A, B = srt(t1, R1, s1), srt(t2, R2, s2)
-        got = M.iou_3d(A, B, e1, e2)
+        got = NM.iou_3d(A, B, e1, e2)
         assert got == pytest.approx(_exact_iou_halfspaces(A, B, e1, e2), abs=1e-9)
-        assert got == pytest.approx(M.iou_3d(B, A, e2, e1), abs=1e-12)
+        assert got == pytest.approx(NM.iou_3d(B, A, e2, e1), abs=1e-12)
         # Invariant under a common rigid motion.
         G = srt(rng.normal(size=3), Rotation.random(random_state=1).as_matrix())
-        assert M.iou_3d(G @ A, G @ B, e1, e2) == pytest.approx(got, abs=1e-9)
+        assert NM.iou_3d(G @ A, G @ B, e1, e2) == pytest.approx(got, abs=1e-9)
 
 
 def test_legacy_iou_matches_official_layout_twin():
@@ -260,7 +261,7 @@ def test_legacy_iou_matches_official_layout_twin():
         B = srt(rng.normal(scale=0.2, size=3) + [0, 0, 1], R2, rng.uniform(0.1, 0.5))
         e1, e2 = rng.uniform(0.2, 0.6, 3), rng.uniform(0.2, 0.6, 3)
         want = _legacy_iou_as_official(A, B, e1, e2)
-        got = M.iou_3d_legacy(A, B, e1, e2)
+        got = NM.iou_3d_legacy(A, B, e1, e2)
         assert got == pytest.approx(want, abs=1e-12) or (math.isnan(got) and math.isnan(want))
         # Symmetric: the official loop, best = max(best, iou) from 0 over 20 turns of box 1.
         best = 0
@@ -268,14 +269,14 @@ def test_legacy_iou_matches_official_layout_twin():
             turn = np.eye(4)
             turn[:3, :3] = rotation_y(2 * math.pi * i / 20)
             best = max(best, _legacy_iou_as_official(A @ turn, B, e1, e2))
-        assert M.iou_3d_legacy(A, B, e1, e2, symmetric=True) == pytest.approx(best, abs=1e-12)
+        assert NM.iou_3d_legacy(A, B, e1, e2, symmetric=True) == pytest.approx(best, abs=1e-12)
 
 
 def test_iou_argument_errors():
     with pytest.raises(ValueError, match="4x4"):
-        M.iou_3d(np.eye(3), np.eye(4), EXTENTS, EXTENTS)
+        NM.iou_3d(np.eye(3), np.eye(4), EXTENTS, EXTENTS)
     with pytest.raises(ValueError, match="positive extents"):
-        M.iou_3d(np.eye(4), np.eye(4), [0.1, 0, 0.1], EXTENTS)
+        NM.iou_3d(np.eye(4), np.eye(4), [0.1, 0, 0.1], EXTENTS)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -288,12 +289,12 @@ def test_voc_ap_hand_computed():
     # right: 1, 2/3, 2/3, 1/2; AP = 1/3 * 1 + 1/3 * 2/3 + 1/3 * 0 (recall 1 never reached) = 5/9.
     matched = [False, True, True, False]
     scores = [0.8, 0.9, 0.7, 0.6]  # unsorted on purpose
-    assert M.voc_ap(matched, scores, num_gt=3) == pytest.approx(5 / 9)
-    assert M.voc_ap([True, True], [0.5, 0.4], num_gt=2) == pytest.approx(1.0)
-    assert M.voc_ap([], [], num_gt=4) == 0.0
-    assert math.isnan(M.voc_ap([False], [1.0], num_gt=0))
+    assert NM.voc_ap(matched, scores, num_gt=3) == pytest.approx(5 / 9)
+    assert NM.voc_ap([True, True], [0.5, 0.4], num_gt=2) == pytest.approx(1.0)
+    assert NM.voc_ap([], [], num_gt=4) == 0.0
+    assert math.isnan(NM.voc_ap([False], [1.0], num_gt=0))
     with pytest.raises(ValueError, match="num_gt"):
-        M.voc_ap([True, True], [1, 1], num_gt=1)
+        NM.voc_ap([True, True], [1, 1], num_gt=1)
 
 
 def _image(gt, pred, handle=None):
@@ -343,11 +344,11 @@ def test_nocs_map_tiny_hand_problem():
         ),
     ]
     # Premises of the hand computation.
-    assert M.iou_3d(srt((-1, 0, 1), tilt), srt((-1, 0, 1)), EXTENTS, EXTENTS) > 0.75
-    assert M.iou_3d(srt((1.12, 0, 1)), srt((1, 0, 1)), EXTENTS, EXTENTS) == pytest.approx(
+    assert NM.iou_3d(srt((-1, 0, 1), tilt), srt((-1, 0, 1)), EXTENTS, EXTENTS) > 0.75
+    assert NM.iou_3d(srt((1.12, 0, 1)), srt((1, 0, 1)), EXTENTS, EXTENTS) == pytest.approx(
         0.18 / 0.42
     )
-    out = M.nocs_map(images, iou="exact")
+    out = NM.nocs_map(images, iou="exact")
     cam = out["per_class"]["camera"]
     want = {
         "IoU25": 1.0,
@@ -372,10 +373,10 @@ def test_nocs_map_tiny_hand_problem():
     assert math.isnan(out["per_class"]["bottle"]["IoU25"])  # no ground truth: left out of the mean
     # Without the IoU pre-match for pose, P2 joins as a false positive (score 0.6, last): the
     # 5deg2cm sequence TP FP FP FP still gives 1/3, the 10cm one TP FP TP FP gives 5/9 too.
-    all_pairs = M.nocs_map(images, iou="exact", pose_iou_threshold=None)
+    all_pairs = NM.nocs_map(images, iou="exact", pose_iou_threshold=None)
     assert all_pairs["per_class"]["camera"]["5deg2cm"] == pytest.approx(1 / 3)
     # Legacy IoU depends on absolute position; it runs and stays within [0, 1] here.
-    legacy = M.nocs_map(images, iou="legacy")
+    legacy = NM.nocs_map(images, iou="legacy")
     assert 0.0 <= legacy["per_class"]["camera"]["IoU25"] <= 1.0
 
 
@@ -393,7 +394,7 @@ def test_nocs_map_symmetric_classes_and_hidden_handles():
             handle=[1, 0, 1],
         )
     ]
-    out = M.nocs_map(images, iou="exact")
+    out = NM.nocs_map(images, iou="exact")
     assert out["per_class"]["bottle"]["5deg2cm"] == pytest.approx(1.0)
     assert out["per_class"]["bottle"]["IoU75"] == pytest.approx(1.0)
     # Mug: TP (hidden handle) then FP: AP 1/2 at 5deg2cm; both boxes overlap their gt at IoU25.
@@ -401,13 +402,13 @@ def test_nocs_map_symmetric_classes_and_hidden_handles():
     assert out["per_class"]["mug"]["IoU25"] == pytest.approx(1.0)
     # The same bottle as a camera (non-symmetric) fails 5deg2cm.
     as_camera = [_image([(CAMERA_ID, gt_bottle)], [(CAMERA_ID, pred_bottle, 1.0)])]
-    assert M.nocs_map(as_camera, iou="exact")["per_class"]["camera"]["5deg2cm"] == 0.0
+    assert NM.nocs_map(as_camera, iou="exact")["per_class"]["camera"]["5deg2cm"] == 0.0
 
 
 def test_greedy_pose_match_nan_passes_like_official():
     rot = np.array([[np.nan, 1.0]])
     trans = np.array([[0.0, 50.0]])
-    pm, gm = M._greedy_pose_match(rot, trans, deg=5, cm=2)
+    pm, gm = NM._greedy_pose_match(rot, trans, deg=5, cm=2)
     # NaN sums sort last; gt 1 fails (50 cm), the NaN pair passes every test.
     assert pm.tolist() == [0] and gm.tolist() == [0, -1]
 
@@ -417,17 +418,17 @@ def test_nocs_map_input_errors():
     bad = dict(good)
     del bad["pred_scores"]
     with pytest.raises(ValueError, match=r"results\[1\].*missing keys \['pred_scores'\]"):
-        M.nocs_map([good, bad])
+        NM.nocs_map([good, bad])
     worse = dict(good, gt_scales=np.ones((2, 3)))
     with pytest.raises(ValueError, match="gt_scales has 2 entries for 1 objects"):
-        M.nocs_map([worse])
+        NM.nocs_map([worse])
     with pytest.raises(ValueError, match="iou must be"):
-        M.nocs_map([good], iou="fast")
+        NM.nocs_map([good], iou="fast")
     degenerate = _image([(CAMERA_ID, srt())], [(CAMERA_ID, np.diag([0.0, 0, 0, 1]), 1.0)])
     degenerate["image_path"] = "scene_1/0007"
     with pytest.raises(ValueError, match=r"results\[0\] \(scene_1/0007\): .*degenerate"):
-        M.nocs_map([degenerate], iou="exact")
+        NM.nocs_map([degenerate], iou="exact")
     with pytest.raises(ValueError, match="expected a dict"):
-        M.nocs_map([[1, 2]])
+        NM.nocs_map([[1, 2]])
     empty = _image([(CAMERA_ID, srt())], [])
-    assert M.nocs_map([empty], iou="exact")["per_class"]["camera"]["IoU25"] == 0.0
+    assert NM.nocs_map([empty], iou="exact")["per_class"]["camera"]["IoU25"] == 0.0

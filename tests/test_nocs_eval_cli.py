@@ -9,9 +9,9 @@ import pickle
 import numpy as np
 import pytest
 
-from glissando import metrics
 from glissando.cli import main
 from glissando.errors import UserError
+from glissando.evaluation.nocs_map import nocs_map
 from glissando.geometry import compose_srt
 from glissando.io_pickle import restricted_load, restricted_loads
 
@@ -142,7 +142,7 @@ def test_nocs_eval_cli_scores_folder_and_writes_json(tmp_path, capsys):
     assert "NOCS mAP of 4 images" in printed and "| **mean** |" in printed
     assert "10deg10cm" in printed and "| mug | 4 |" in printed
     data = json.loads(out_json.read_text())
-    want = metrics.nocs_map(images, iou="exact")
+    want = nocs_map(images, iou="exact")
     assert data["mAP"]["IoU25"] == pytest.approx(want["mAP"]["IoU25"])
     assert data["mAP"]["10deg5cm"] == pytest.approx(want["mAP"]["10deg5cm"])
     assert data["per_class"]["bowl"]["IoU50"] is None  # no ground truth: NaN -> null
@@ -189,7 +189,7 @@ def test_results_fields_of_the_wrong_type_are_named(key, value, message):
     image = _results_image(0)
     image[key] = value
     with pytest.raises(ValueError, match=message):
-        metrics.nocs_map([image])
+        nocs_map([image])
 
 
 def test_nocs_eval_skips_bad_files_counts_them_and_warns_about_unknown_ids(tmp_path, capsys):
@@ -215,5 +215,5 @@ def test_nocs_eval_skips_bad_files_counts_them_and_warns_about_unknown_ids(tmp_p
     assert "1 gt object(s) with class ids outside 1..6 were not scored (id 0: 1)" in captured.err
     assert "NOCS mAP of 3 images" in captured.out
     data = json.loads(out_json.read_text())
-    assert data["mAP"]["IoU50"] == pytest.approx(metrics.nocs_map(good)["mAP"]["IoU50"])
+    assert data["mAP"]["IoU50"] == pytest.approx(nocs_map(good)["mAP"]["IoU50"])
     assert data["unscored_class_ids"] == {"gt": {"0": 1}, "pred": {"9": 1}}

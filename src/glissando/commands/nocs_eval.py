@@ -1,8 +1,9 @@
 """``glissando nocs-eval DIR [--iou legacy|exact] [--json OUT]``: NOCS mAP of results pickles.
 
 Scores a folder of per-image results pickles in the official NOCS layout (``results_*.pkl``, from
-any method) with :func:`glissando.metrics.nocs_map` and prints the table. Pickles are read only
-through :func:`glissando.io_pickle.restricted_load` (numpy arrays and builtins, nothing else).
+any method) with :func:`glissando.evaluation.nocs_map.nocs_map` and prints the table. Pickles
+are read only through :func:`glissando.io_pickle.restricted_load` (numpy arrays and builtins,
+nothing else).
 """
 
 from __future__ import annotations
@@ -55,8 +56,8 @@ def load_results(folder) -> tuple[list[dict], list[str]]:
     from pathlib import Path
 
     from glissando.errors import UserError
+    from glissando.evaluation.nocs_map import check_results_entry
     from glissando.io_pickle import restricted_load
-    from glissando.metrics import check_results_entry
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -103,7 +104,7 @@ def run(args) -> int:
     import math
 
     from glissando.errors import UserError
-    from glissando.metrics import nocs_map
+    from glissando.evaluation.nocs_map import nocs_map
     from glissando.outputs import atomic_write_text, output_file
 
     if args.json:

@@ -4,8 +4,8 @@ The paper crops every object with its ground-truth mask (``glissando evaluate``'
 The methods it is compared with on the NOCS mAP crop the masks of the Mask R-CNN detections that
 NOCS and Object-DeformNet (SPD) distribute (docs/formats.md 1.6b): every detection, false positives
 included, becomes one prediction with the detector's class and score, and
-:func:`glissando.metrics.nocs_map` matches the predictions to the ground truth by 3D IoU as the
-official code does, so missed objects, wrong classes and false positives all count.
+:func:`glissando.evaluation.nocs_map.nocs_map` matches the predictions to the ground truth by 3D
+IoU as the official code does, so missed objects, wrong classes and false positives all count.
 
 Detection files, one per image, in a folder (docs/evaluation.md, "Detections"):
 

@@ -2,8 +2,8 @@
 NOCS mAP computed on it.
 
 The NOCS mAP family (3D IoU 25/50/75, 5deg2cm ... 10deg10cm) is computed by
-:func:`glissando.metrics.nocs_map` from per-image predictions (one prediction per ground-truth
-object crop, score 1), which are also written as official-style results pickles
+:func:`glissando.evaluation.nocs_map.nocs_map` from per-image predictions (one prediction per
+ground-truth object crop, score 1), which are also written as official-style results pickles
 (``results/results_<split>_<image>.pkl``) for other tools.
 """
 
@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from glissando import geometry
+from glissando.evaluation.nocs_map import nocs_map
 from glissando.evaluation.records import json_ready, records_by_image
 
 
@@ -96,14 +97,12 @@ def write_results_pickles(results: Sequence[Mapping], folder: Path, split: str) 
 
 
 def nocs_map_metrics(results: Sequence[Mapping]) -> dict | None:
-    """The NOCS mAP family (:func:`glissando.metrics.nocs_map`) with the legacy IoU of the
-    official code (the published numbers') and with the exact oriented-box IoU:
+    """The NOCS mAP family (:func:`glissando.evaluation.nocs_map.nocs_map`) with the legacy IoU
+    of the official code (the published numbers') and with the exact oriented-box IoU:
     ``{"legacy": ..., "exact": ...}``; None when there are no results."""
-    from glissando import metrics
-
     if not results:
         return None
     return {
-        "legacy": json_ready(metrics.nocs_map(list(results), iou="legacy")),
-        "exact": json_ready(metrics.nocs_map(list(results), iou="exact")),
+        "legacy": json_ready(nocs_map(list(results), iou="legacy")),
+        "exact": json_ready(nocs_map(list(results), iou="exact")),
     }
