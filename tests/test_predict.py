@@ -14,13 +14,8 @@ from _tiny_model import perturbed_tiny_model
 from glissando import geometry
 from glissando.errors import UserError
 from glissando.model import GlissandoNet
-from glissando.predict import (
-    ObjectPrediction,
-    Predictor,
-    check_intrinsics,
-    load_image,
-    model_crop_box,
-)
+from glissando.predict import ObjectPrediction, Predictor
+from glissando.predict_inputs import check_intrinsics, load_image, model_crop_box
 from glissando.weights import save_pretrained
 
 CATEGORIES = ["bottle", "bowl", "camera", "can", "laptop", "mug"]

@@ -145,7 +145,7 @@ def run_prediction(
 
     from glissando.commands.predict import write_outputs
     from glissando.pages import camera_scene_figure, object_table_html
-    from glissando.predict import check_intrinsics, load_image
+    from glissando.predict_inputs import check_intrinsics, load_image
     from glissando.predict_io import masks_from_label_image
 
     if image_path is None or str(image_path) == "":

@@ -101,11 +101,12 @@ def png_data_uri(image_u8: np.ndarray) -> str:
 
 
 def _as_image_u8(image) -> np.ndarray:
-    """Any image :func:`glissando.predict.load_image` reads (uint8 arrays kept) -> (H, W, 3) u8."""
+    """Any image :func:`glissando.predict_inputs.load_image` reads (uint8 arrays kept) -> (H, W,
+    3) u8."""
     array = image if isinstance(image, np.ndarray) else None
     if array is not None and array.dtype == np.uint8 and array.ndim == 3 and array.shape[2] == 3:
         return array
-    from glissando.predict import load_image
+    from glissando.predict_inputs import load_image
 
     return np.round(load_image(image) * 255.0).astype(np.uint8)
 
@@ -155,8 +156,8 @@ def overlay_figure(image, K, predictions: Sequence) -> Any:
     """The image with every object's projected cloud, 3-D box and axes drawn over it.
 
     Args:
-        image: the full image, (H, W, 3) uint8 or anything :func:`glissando.predict.load_image`
-            reads.
+        image: the full image, (H, W, 3) uint8 or anything
+            :func:`glissando.predict_inputs.load_image` reads.
         K: (3, 3) or (fx, fy, cx, cy) intrinsics of ``image`` (pixels, centres at integers).
         predictions: :class:`glissando.predict.ObjectPrediction` objects of this image.
 
@@ -167,7 +168,7 @@ def overlay_figure(image, K, predictions: Sequence) -> Any:
         and axes (x red, y green, z blue), grouped in the legend.
     """
     from glissando import geometry
-    from glissando.predict import check_intrinsics
+    from glissando.predict_inputs import check_intrinsics
     from glissando.viz import nocs_colors
 
     go = plotly_graph_objects()
@@ -257,7 +258,7 @@ def camera_scene_figure(K, image_hw: tuple[int, int], predictions: Sequence) -> 
         ``points_camera`` (NOCS colours) and box and axes lines; the frustum reaches the farthest
         object's depth (1 m without objects).
     """
-    from glissando.predict import check_intrinsics
+    from glissando.predict_inputs import check_intrinsics
     from glissando.viz import nocs_colors
 
     go = plotly_graph_objects()
@@ -385,7 +386,7 @@ def prediction_page(image, K, predictions: Sequence, title: str = "Glissando pre
     """One self-contained HTML page for one image's predictions (see the module docstring).
 
     Args:
-        image: the full image (what :func:`glissando.predict.load_image` reads, or (H, W, 3)
+        image: the full image (what :func:`glissando.predict_inputs.load_image` reads, or (H, W, 3)
             uint8).
         K: its intrinsics, (3, 3) or (fx, fy, cx, cy) in pixels.
         predictions: the image's :class:`glissando.predict.ObjectPrediction` objects (from
@@ -396,7 +397,7 @@ def prediction_page(image, K, predictions: Sequence, title: str = "Glissando pre
         The HTML text. The page embeds plotly's JavaScript and the image, fetches nothing, and
         holds every object's ``pose_dict()`` in ``<script id="glissando-predictions">``.
     """
-    from glissando.predict import check_intrinsics
+    from glissando.predict_inputs import check_intrinsics
 
     image_u8 = _as_image_u8(image)
     K = check_intrinsics(K)

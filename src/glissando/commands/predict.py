@@ -205,7 +205,7 @@ def write_outputs(image_path: Path, pixels, K, predictions, out_dir: Path, binar
 
 def _predict_one(predictor, image_path: Path, K, args, folder_mode: bool, out_root: Path) -> int:
     from glissando.outputs import staged_dir
-    from glissando.predict import load_image
+    from glissando.predict_inputs import load_image
 
     pixels = load_image(image_path)
     boxes, masks, labels, scores = _objects_for_image(
@@ -228,7 +228,8 @@ def run(args: argparse.Namespace) -> int:
 
     from glissando.devices import resolve_device
     from glissando.outputs import check_fresh, output_dir
-    from glissando.predict import DEFAULT_CROP_MARGIN, Predictor, check_intrinsics
+    from glissando.predict import DEFAULT_CROP_MARGIN, Predictor
+    from glissando.predict_inputs import check_intrinsics
 
     K = check_intrinsics(args.intrinsics, "--intrinsics")
     if args.batch_size <= 0:

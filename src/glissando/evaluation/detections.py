@@ -232,7 +232,7 @@ def detection_results(
         "reason"}]}``. An image whose file is missing or bad keeps its ground truth with no
         prediction (its objects count as missed) and is counted.
     """
-    from glissando.predict import load_image
+    from glissando.predict_inputs import load_image
 
     model_categories = list(getattr(predictor, "categories", []) or [])
     needs_category = bool(getattr(getattr(predictor, "config", None), "category_input", False))
