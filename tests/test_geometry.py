@@ -14,6 +14,7 @@ from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
 from glissando import geometry as geo
+from glissando.geometry import alignment
 
 SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 
@@ -487,7 +488,7 @@ def test_umeyama_ransac_errors():
 
 
 def test_four_distinct_indices_are_distinct_and_cover_range():
-    idx = geo._four_distinct(np.random.default_rng(0), 5000, 6)
+    idx = alignment._four_distinct(np.random.default_rng(0), 5000, 6)
     assert all(len(set(row)) == 4 for row in idx.tolist())
     counts = np.bincount(idx.ravel(), minlength=6)
     np.testing.assert_allclose(counts / counts.sum(), 1 / 6, atol=0.01)
