@@ -34,7 +34,8 @@ def _cpu_seconds() -> float:
 
 
 def _render_only(kind: str, n: int) -> tuple[float, float]:
-    from glissando.synth.generate import GenerateConfig, ShapeLibrary, render_frame, sample_frame
+    from glissando.synth.frames import GenerateConfig, ShapeLibrary, sample_frame
+    from glissando.synth.generate import render_frame
     from glissando.synth.render import create_renderer
 
     config = GenerateConfig(seed=1)

@@ -223,7 +223,8 @@ def test_mug_handle_visibility_follows_the_view():
     from types import SimpleNamespace
 
     from glissando.synth import render as rd
-    from glissando.synth.generate import CAMERA_K, _handle_visible
+    from glissando.synth.frames import CAMERA_K
+    from glissando.synth.generate import _handle_visible
     from glissando.synth.shapes import instance_shape
 
     shape = instance_shape("mug", "train", 1, seed=0)

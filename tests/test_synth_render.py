@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from glissando.synth import render as rd
-from glissando.synth.generate import GenerateConfig, ShapeLibrary, render_frame, sample_frame
+from glissando.synth.frames import GenerateConfig, ShapeLibrary, sample_frame
+from glissando.synth.generate import render_frame
 
 HAS_EGL = rd.egl_available()
 
