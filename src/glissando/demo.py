@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from glissando.errors import UserError
+from glissando.evaluation.run import BASELINE_NAME
 
 #: Synthetic dataset of the demo (keyword arguments of generate_dataset that it accepts).
 DEMO_DATA = {
@@ -42,7 +43,6 @@ DEMO_DATA = {
     "seed": 0,
     "workers": 2,
 }
-BASELINE_NAME = "category mean (medoid shape, mean pose)"
 
 
 def _repo_configs() -> Path:

@@ -51,7 +51,7 @@ from glissando.evaluation.report import model_variant, write_report
 #: training splits (``data.train_splits`` of its config).
 TRAINING_SPLITS = "training"
 #: The category-mean baseline's name in the tables.
-BASELINE_LABEL = "category mean (medoid shape, mean pose)"
+BASELINE_NAME = "category mean (medoid shape, mean pose)"
 #: The ``conventions`` section of metrics.json.
 CONVENTIONS = {
     "chamfer_x1000": "squared NN distances, mean per direction, two directions summed, "
@@ -217,7 +217,7 @@ def evaluate(
         mean_records = category_mean_records(train_set, records)
         if is_pix3d:
             pix3d.add_protocol_chamfer(mean_records)
-        methods[BASELINE_LABEL], maps[BASELINE_LABEL] = ground_truth_masks.method_scores(
+        methods[BASELINE_NAME], maps[BASELINE_NAME] = ground_truth_masks.method_scores(
             mean_records, present
         )
 

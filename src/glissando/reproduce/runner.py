@@ -278,7 +278,7 @@ def make_record(
 
 def baseline_record(metrics: Mapping[str, Any], data: Path, machine, from_run: str) -> dict:
     """The category-mean baseline's record (from the evaluation that fitted it)."""
-    from glissando.demo import BASELINE_NAME
+    from glissando.evaluation.run import BASELINE_NAME
 
     method = metrics["methods"][BASELINE_NAME]
     return {
