@@ -33,8 +33,9 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from glissando.errors import UserError
 from glissando.evaluation import detections as detections_protocol
@@ -87,6 +88,150 @@ def dropped_samples(dataset) -> dict[str, int]:
     return dict(total)
 
 
+def evaluated_objects(
+    data_cfg: Mapping,
+    split: str,
+    model_config,
+    *,
+    occlusion_on: str,
+    max_samples: int | None,
+    whole_images: bool,
+):
+    """The objects of ``split`` that are evaluated: the split's dataset (the run's validation
+    list, ``data.val_samples``, when ``split`` is its validation split), then up to
+    ``max_samples`` of it (whole images with ``whole_images``: the detection protocol)."""
+    from glissando.data.registry import subset
+    from glissando.train.data import build_dataset, validation_samples
+
+    cfg = dict(data_cfg, occlusion=None, occlusion_on=occlusion_on)
+    dataset = build_dataset(cfg, split, model_config, training=False)
+    if split == data_cfg.get("val_split"):
+        # The run's validation list (data.val_samples: the ablation protocol's 3 x 200).
+        dataset = validation_samples(dataset, cfg)
+    if whole_images:
+        return detections_protocol.whole_image_subset(dataset, max_samples, 1234)
+    return subset(dataset, max_samples, 1234)
+
+
+def training_objects(data_cfg: Mapping, train_splits: Sequence[str], model_config):
+    """The training splits the category-mean baseline is fitted on, as one dataset."""
+    import torch
+
+    from glissando.train.data import build_dataset
+
+    parts = [build_dataset(data_cfg, s, model_config, training=False) for s in train_splits]
+    return parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
+
+
+def second_checkpoint_scores(
+    checkpoint: str | Path, dataset, present: Sequence[str], *, is_pix3d: bool, scoring: Mapping
+) -> tuple[str, dict, dict | None]:
+    """``(label, aggregate, NOCS mAP)`` of another checkpoint (``--baseline``) on the same
+    objects; the label is ``"baseline: <its run name>"``."""
+    from glissando.weights import load_training_checkpoint
+
+    other, other_hparams = load_training_checkpoint(checkpoint)
+    records, _ = ground_truth_masks.predict_and_score(other, dataset, is_pix3d=is_pix3d, **scoring)
+    label = "baseline: " + str(other_hparams["train"].get("name", Path(checkpoint).stem))
+    return (label, *ground_truth_masks.method_scores(records, present))
+
+
+def category_mean_scores(
+    train_set, records: Sequence[Mapping[str, Any]], present: Sequence[str], is_pix3d: bool
+) -> tuple[dict, dict | None]:
+    """``(aggregate, NOCS mAP)`` of the category-mean baseline fitted on ``train_set``, on the
+    objects of ``records``."""
+    mean_records = category_mean_records(train_set, records)
+    if is_pix3d:
+        pix3d.add_protocol_chamfer(mean_records)
+    return ground_truth_masks.method_scores(mean_records, present)
+
+
+def split_occlusion_study(
+    model,
+    data_cfg: Mapping,
+    split: str,
+    model_config,
+    present: Sequence[str],
+    out_dir: Path,
+    *,
+    occlusion_images: int,
+    occlusion_on: str,
+    max_samples: int | None,
+    say: Callable[[str], None],
+    scoring: Mapping,
+) -> tuple[dict[str, Mapping], dict[str, Any]]:
+    """:func:`glissando.evaluation.occlusion.occlusion_study` on ``split`` with the checkpoint's
+    data settings: ``(rows, protocol)``."""
+    from glissando.train.data import build_dataset
+
+    def build_occluded(where: str | None):
+        cfg = dict(data_cfg, occlusion=where, occlusion_on=occlusion_on)
+        return build_dataset(cfg, split, model_config, training=False)
+
+    plain = build_dataset(dict(data_cfg, occlusion=None), split, model_config, training=False)
+    return occlusion_study(
+        model,
+        plain,
+        build_occluded,
+        split,
+        present,
+        out_dir,
+        occlusion_images=occlusion_images,
+        occlusion_on=occlusion_on,
+        max_samples=max_samples,
+        say=say,
+        **scoring,
+    )
+
+
+def pix3d_section(
+    methods: Mapping[str, Mapping],
+    split: str,
+    records: Sequence[Mapping[str, Any]],
+    train_splits: Sequence[str],
+) -> dict:
+    """The ``pix3d_table4`` section of metrics.json (:func:`glissando.evaluation.pix3d.table4`)
+    with the point counts of the evaluated clouds."""
+    return pix3d.table4(
+        methods,
+        split,
+        train_splits=train_splits,
+        predicted_points=int(records[0]["pred_points"].shape[0]) if records else None,
+        ground_truth_points=(
+            int(records[0]["points"].shape[0]) if records and "points" in records[0] else None
+        ),
+    )
+
+
+def metrics_document(
+    summary: Mapping,
+    methods: Mapping,
+    maps: Mapping,
+    occlusion_rows: Mapping,
+    occlusion_info: Mapping | None,
+    figure_paths: Mapping,
+    pix3d_table: Mapping | None,
+    detection_section: Mapping | None,
+) -> dict:
+    """The content of ``metrics.json``, JSON-ready (:func:`glissando.evaluation.records.
+    json_ready`): the sections in their order, the optional ones only when present."""
+    document = {
+        "summary": summary,
+        "conventions": CONVENTIONS,
+        "methods": methods,
+        "nocs_map": maps,
+        "occlusion": occlusion_rows or None,
+        "occlusion_protocol": occlusion_info,
+        "figures": figure_paths,
+    }
+    if pix3d_table is not None:
+        document["pix3d_table4"] = pix3d_table
+    if detection_section is not None:
+        document["detections"] = detection_section
+    return json_ready(document)
+
+
 def evaluate(
     checkpoint: str | Path,
     data_root: str | Path,
@@ -130,11 +275,7 @@ def evaluate(
     ``results_detections/``. ``max_samples`` then takes whole
     images.
     """
-    import torch
-
     from glissando.data.augment import check_occlusion_frame
-    from glissando.data.registry import subset
-    from glissando.train.data import build_dataset, validation_samples
     from glissando.weights import load_training_checkpoint
 
     start = time.perf_counter()
@@ -144,7 +285,6 @@ def evaluate(
         raise UserError(f"{checkpoint}: the checkpoint holds no training config to evaluate with")
     data_cfg = evaluation_data_config(hparams, data_root)
     model_config = model.config
-    categories = list(hparams["categories"])
     split = split or data_cfg["val_split"]
     if split is None:
         raise UserError(f"{checkpoint}: no validation split in its config; pass a split")
@@ -154,27 +294,23 @@ def evaluate(
     if occlusion_images < 1:
         raise UserError(f"occlusion_images must be >= 1, got {occlusion_images}")
 
-    def load(split_name: str):
-        cfg = dict(data_cfg, occlusion=None, occlusion_on=occlusion_on)
-        dataset = build_dataset(cfg, split_name, model_config, training=False)
-        if split_name == data_cfg.get("val_split"):
-            # The run's validation list (data.val_samples: the ablation protocol's 3 x 200).
-            dataset = validation_samples(dataset, cfg)
-        if source is not None:
-            return detections_protocol.whole_image_subset(dataset, max_samples, 1234)
-        return subset(dataset, max_samples, 1234)
-
     def say(text: str):
         if progress:
             print(text, flush=True)
 
-    dataset = load(split)
+    dataset = evaluated_objects(
+        data_cfg,
+        split,
+        model_config,
+        occlusion_on=occlusion_on,
+        max_samples=max_samples,
+        whole_images=source is not None,
+    )
     if len(dataset) == 0:
         raise UserError(f"split {split!r} under {data_root}: no objects to evaluate")
     train_set = None
     if train_split is not None:
-        parts = [build_dataset(data_cfg, s, model_config, training=False) for s in train_splits]
-        train_set = parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
+        train_set = training_objects(data_cfg, train_splits, model_config)
     out_dir.mkdir(parents=True, exist_ok=True)
     say(f"evaluate: {len(dataset)} objects of {split} ({data_root})")
     is_pix3d = data_cfg["dataset"] == "pix3d"
@@ -184,7 +320,7 @@ def evaluate(
     records, skipped = ground_truth_masks.predict_and_score(
         model, dataset, is_pix3d=is_pix3d, keep_images=64, **scoring
     )
-    present = ground_truth_masks.present_categories(records, categories)
+    present = ground_truth_masks.present_categories(records, hparams["categories"])
     methods: dict[str, Mapping] = {}
     maps: dict[str, Mapping | None] = {}
     methods[MODEL_LABEL], model_maps = ground_truth_masks.model_scores(
@@ -203,46 +339,31 @@ def evaluate(
     # 3. Other methods on the same objects: a second checkpoint, the category-mean baseline.
     if baseline_checkpoint is not None:
         say(f"evaluate: baseline checkpoint {baseline_checkpoint}")
-        other, other_hparams = load_training_checkpoint(baseline_checkpoint)
-        other_records, _ = ground_truth_masks.predict_and_score(
-            other, dataset, is_pix3d=is_pix3d, **scoring
+        label, methods[label], maps[label] = second_checkpoint_scores(
+            baseline_checkpoint, dataset, present, is_pix3d=is_pix3d, scoring=scoring
         )
-        label = "baseline: " + str(
-            other_hparams["train"].get("name", Path(baseline_checkpoint).stem)
-        )
-        methods[label], maps[label] = ground_truth_masks.method_scores(other_records, present)
-
     if train_set is not None and len(train_set):
         say(f"evaluate: fitting the category-mean baseline on {', '.join(train_splits)}")
-        mean_records = category_mean_records(train_set, records)
-        if is_pix3d:
-            pix3d.add_protocol_chamfer(mean_records)
-        methods[BASELINE_NAME], maps[BASELINE_NAME] = ground_truth_masks.method_scores(
-            mean_records, present
+        methods[BASELINE_NAME], maps[BASELINE_NAME] = category_mean_scores(
+            train_set, records, present, is_pix3d
         )
 
     # 4. The occlusion study (paper Table 7).
     occlusion_rows: dict[str, Mapping] = {}
     occlusion_info = None
     if occlusion:
-
-        def build_occluded(where: str | None):
-            cfg = dict(data_cfg, occlusion=where, occlusion_on=occlusion_on)
-            return build_dataset(cfg, split, model_config, training=False)
-
-        plain = build_dataset(dict(data_cfg, occlusion=None), split, model_config, training=False)
-        occlusion_rows, occlusion_info = occlusion_study(
+        occlusion_rows, occlusion_info = split_occlusion_study(
             model,
-            plain,
-            build_occluded,
+            data_cfg,
             split,
+            model_config,
             present,
             out_dir,
             occlusion_images=occlusion_images,
             occlusion_on=occlusion_on,
             max_samples=max_samples,
             say=say,
-            **scoring,
+            scoring=scoring,
         )
 
     # 5. Figures, metrics.json, report.md and report.html.
@@ -250,7 +371,6 @@ def evaluate(
     if figures:
         say("evaluate: figures")
         figure_paths = write_figures(records, out_dir, checkpoint, metrics_csv)
-
     summary = {
         "checkpoint": str(checkpoint),
         "data": str(data_root),
@@ -263,29 +383,18 @@ def evaluate(
     }
     pix3d_table = None
     if is_pix3d:
-        pix3d_table = pix3d.table4(
-            methods,
-            split,
-            train_splits=train_splits if train_set is not None else (),
-            predicted_points=int(records[0]["pred_points"].shape[0]) if records else None,
-            ground_truth_points=(
-                int(records[0]["points"].shape[0]) if records and "points" in records[0] else None
-            ),
-        )
-    metrics_out = {
-        "summary": summary,
-        "conventions": CONVENTIONS,
-        "methods": methods,
-        "nocs_map": maps,
-        "occlusion": occlusion_rows or None,
-        "occlusion_protocol": occlusion_info,
-        "figures": figure_paths,
-    }
-    if pix3d_table is not None:
-        metrics_out["pix3d_table4"] = pix3d_table
-    if detection_section is not None:
-        metrics_out["detections"] = detection_section
-    metrics_out = json_ready(metrics_out)
+        fitted_on = train_splits if train_set is not None else ()
+        pix3d_table = pix3d_section(methods, split, records, fitted_on)
+    metrics_out = metrics_document(
+        summary,
+        methods,
+        maps,
+        occlusion_rows,
+        occlusion_info,
+        figure_paths,
+        pix3d_table,
+        detection_section,
+    )
     (out_dir / "metrics.json").write_text(json.dumps(metrics_out, indent=2))
     write_report(
         out_dir,
