@@ -62,9 +62,9 @@ def occlusion_rows(model, load, present, batch_size, num_workers, device, say):
 
 def occlusion_study(
     model,
-    plain,
-    build,
+    data_cfg: Mapping,
     split: str,
+    model_config,
     present: Sequence[str],
     out_dir: Path,
     *,
@@ -76,20 +76,25 @@ def occlusion_study(
     device: str,
     say: Callable[[str], None],
 ) -> tuple[dict[str, Mapping], dict[str, Any]]:
-    """The whole study of the module docstring: ``(rows, protocol)``, the rows of
-    :func:`occlusion_rows` and the ``occlusion_protocol`` section of metrics.json (the drawn
-    sample list written to ``out_dir/occlusion_images.json`` when the dataset names its images).
-
-    ``plain`` is the evaluated ``split``'s dataset without occlusion (the images are drawn from
-    it); ``build(occlusion)`` the same split with the loader's ``occlusion`` option (None: no
-    block) and the block on ``occlusion_on``; ``max_samples`` caps the objects of each case as in
-    the rest of the evaluation.
+    """The whole study of the module docstring on ``split``, built with the checkpoint's
+    evaluation ``data_cfg`` (:func:`glissando.evaluation.run.evaluation_data_config`):
+    ``(rows, protocol)``, the rows of :func:`occlusion_rows` and the ``occlusion_protocol``
+    section of metrics.json (the drawn sample list written to ``out_dir/occlusion_images.json``
+    when the dataset names its images). The images are drawn from the split without occlusion;
+    each case has the loader's ``occlusion`` option with the block on ``occlusion_on``;
+    ``max_samples`` caps the objects of each case as in the rest of the evaluation.
     """
     import torch
 
     from glissando.data.registry import subset
     from glissando.data.samples import select_samples, write_sample_list
+    from glissando.train.data import build_dataset
 
+    def build(where: str | None):
+        cfg = dict(data_cfg, occlusion=where, occlusion_on=occlusion_on)
+        return build_dataset(cfg, split, model_config, training=False)
+
+    plain = build_dataset(dict(data_cfg, occlusion=None), split, model_config, training=False)
     chosen, listed = occlusion_samples(plain, split, occlusion_images, OCCLUSION_SEED)
     info: dict[str, Any] = {
         "images": occlusion_images,

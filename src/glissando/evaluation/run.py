@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -145,44 +145,6 @@ def category_mean_scores(
     if is_pix3d:
         pix3d.add_protocol_chamfer(mean_records)
     return ground_truth_masks.method_scores(mean_records, present)
-
-
-def split_occlusion_study(
-    model,
-    data_cfg: Mapping,
-    split: str,
-    model_config,
-    present: Sequence[str],
-    out_dir: Path,
-    *,
-    occlusion_images: int,
-    occlusion_on: str,
-    max_samples: int | None,
-    say: Callable[[str], None],
-    scoring: Mapping,
-) -> tuple[dict[str, Mapping], dict[str, Any]]:
-    """:func:`glissando.evaluation.occlusion.occlusion_study` on ``split`` with the checkpoint's
-    data settings: ``(rows, protocol)``."""
-    from glissando.train.data import build_dataset
-
-    def build_occluded(where: str | None):
-        cfg = dict(data_cfg, occlusion=where, occlusion_on=occlusion_on)
-        return build_dataset(cfg, split, model_config, training=False)
-
-    plain = build_dataset(dict(data_cfg, occlusion=None), split, model_config, training=False)
-    return occlusion_study(
-        model,
-        plain,
-        build_occluded,
-        split,
-        present,
-        out_dir,
-        occlusion_images=occlusion_images,
-        occlusion_on=occlusion_on,
-        max_samples=max_samples,
-        say=say,
-        **scoring,
-    )
 
 
 def pix3d_section(
@@ -352,7 +314,7 @@ def evaluate(
     occlusion_rows: dict[str, Mapping] = {}
     occlusion_info = None
     if occlusion:
-        occlusion_rows, occlusion_info = split_occlusion_study(
+        occlusion_rows, occlusion_info = occlusion_study(
             model,
             data_cfg,
             split,
@@ -363,7 +325,7 @@ def evaluate(
             occlusion_on=occlusion_on,
             max_samples=max_samples,
             say=say,
-            scoring=scoring,
+            **scoring,
         )
 
     # 5. Figures, metrics.json, report.md and report.html.
