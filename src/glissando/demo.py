@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from glissando.errors import UserError
+from glissando.evaluation.run import BASELINE_NAME
 
 #: Synthetic dataset of the demo (keyword arguments of generate_dataset that it accepts).
 DEMO_DATA = {
@@ -42,7 +43,6 @@ DEMO_DATA = {
     "seed": 0,
     "workers": 2,
 }
-BASELINE_NAME = "category mean (medoid shape, mean pose)"
 
 
 def _repo_configs() -> Path:
@@ -119,7 +119,7 @@ def train_demo(config: dict, run_dir: Path, force: bool = False) -> dict:
 
 def evaluate_demo(run_dir: Path, data: Path, eval_dir: Path, force: bool = False) -> dict:
     """Stage 3: evaluate ``last.ckpt`` on camera_test (skipped when metrics.json exists)."""
-    from glissando.evaluate import evaluate
+    from glissando.evaluation.run import evaluate
 
     metrics_path = eval_dir / "metrics.json"
     if metrics_path.is_file() and not force:

@@ -278,7 +278,7 @@ def make_record(
 
 def baseline_record(metrics: Mapping[str, Any], data: Path, machine, from_run: str) -> dict:
     """The category-mean baseline's record (from the evaluation that fitted it)."""
-    from glissando.demo import BASELINE_NAME
+    from glissando.evaluation.run import BASELINE_NAME
 
     method = metrics["methods"][BASELINE_NAME]
     return {
@@ -372,7 +372,7 @@ def _train(config: dict, run_dir: Path, say) -> dict:
 
 
 def _evaluate(checkpoint: Path, data: Path, eval_dir: Path, spec: RunSpec, baseline: bool):
-    from glissando.evaluate import evaluate
+    from glissando.evaluation.run import evaluate
 
     metrics_path = eval_dir / "metrics.json"
     if metrics_path.is_file():
