@@ -213,8 +213,16 @@ def test_evaluate_writes_every_file(tiny_data, tmp_path):
         "acc_10deg10cm",
         "rot_err_deg",
         "trans_err_cm",
+        "rot_err_median_deg",
+        "rot_under_30deg",
+        "trans_err_diag",
+        "acc_10deg_0.2d",
     ):
         assert key in overall and np.isfinite(overall[key]), key
+    # Generated data: the size and depth bound of masked crops is reported beside the errors.
+    bound = metrics["size_depth_bound"]["overall"]
+    assert 0 < bound["scale_err_pct"] < 20 and np.isfinite(bound["trans_err_cm"])
+    assert "bound: best predictor that cannot see the size" in (out / "report.md").read_text()
     # The same checkpoint given as --baseline gives the same numbers.
     baseline = next(v for k, v in methods.items() if k.startswith("baseline:"))
     assert baseline["overall"]["chamfer_x1000"] == pytest.approx(overall["chamfer_x1000"])

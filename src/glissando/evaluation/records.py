@@ -11,7 +11,15 @@ Per object crop :func:`object_metrics` adds (units of docs/conventions.md):
   ground-truth pose and the predicted cloud under the predicted pose (metres);
 - ``rot_err_deg`` (symmetric categories and hidden-handle mugs: angle between the y axes),
   ``trans_err_cm`` and ``acc_10deg10cm`` (both within 10 degrees and 10 cm);
-- ``scale_err_pct``: ``100 |s_hat / s - 1|``.
+- ``scale_err_pct``: ``100 |s_hat / s - 1|``;
+- ``rot_under_10deg`` / ``20deg`` / ``30deg``: 1 where the rotation error is below the angle
+  (their means are the shares), and per category ``rot_err_median_deg``, the median rotation
+  error (:data:`CATEGORY_STATISTICS`; "overall" is again the mean over categories);
+- scale-agnostic pose (LaPose's: one RGB image fixes the metric scale only up to a factor that
+  multiplies the size and the depth alike): ``trans_err_diag``, ``|| t_hat / s_hat - t / s ||``,
+  the translation error in units of each box's own diagonal, and ``acc_10deg_0.2d``: within 10
+  degrees and 0.2 diagonals. A prediction whose size and depth share one error factor (the
+  scale-depth ambiguity) is exact by these metrics.
 
 Scale-dependent metrics (APP, 3D IoU mAP) are computed with the predicted scale and again with the
 ground-truth scale (rows labelled "GT scale"). Per-category values are means over the objects of
@@ -41,9 +49,17 @@ OBJECT_METRICS = {
     "trans_err_cm": False,
     "acc_10deg10cm": True,
     "scale_err_pct": False,
+    "rot_under_10deg": True,
+    "rot_under_20deg": True,
+    "rot_under_30deg": True,
+    "trans_err_diag": False,
+    "acc_10deg_0.2d": True,
     "category_acc": True,  # only for models with the auxiliary category head
     "pix3d_chamfer_x1000": False,  # Pix3D only: the Table 4 protocol (glissando.evaluation.pix3d)
 }
+
+#: Per-category statistics other than the mean: name -> (per-object metric, statistic).
+CATEGORY_STATISTICS = {"rot_err_median_deg": ("rot_err_deg", np.median)}
 
 
 def _posed(points: np.ndarray, R: np.ndarray, t: np.ndarray, s: float) -> np.ndarray:
@@ -71,6 +87,12 @@ def object_metrics(records: list[dict[str, Any]]) -> None:
         record["trans_err_cm"] = trans
         record["acc_10deg10cm"] = float(rot < 10.0 and trans < 10.0)
         record["scale_err_pct"] = 100.0 * abs(record["s_pred"] / record["s"] - 1.0)
+        for angle in (10, 20, 30):
+            record[f"rot_under_{angle}deg"] = float(rot < angle)
+        relative = np.asarray(record["t_pred"], np.float64) / float(record["s_pred"])
+        relative = relative - np.asarray(record["t"], np.float64) / float(record["s"])
+        record["trans_err_diag"] = float(np.linalg.norm(relative))
+        record["acc_10deg_0.2d"] = float(rot < 10.0 and record["trans_err_diag"] < 0.2)
         if "category_pred_id" in record:
             record["category_acc"] = float(int(record["category_pred_id"]) == record["category_id"])
         if has_points:
@@ -98,10 +120,11 @@ def aggregate(records: Sequence[Mapping[str, Any]], categories: Sequence[str]) -
             values = [r[name] for r in rows if name in r and np.isfinite(r[name])]
             if values:
                 entry[name] = float(np.mean(values))
+        entry.update(_category_statistics(rows))
         out[category] = entry
     present = [c for c in categories if c in out]
     overall: dict[str, float] = {"count": int(sum(out[c]["count"] for c in present))}
-    for name in OBJECT_METRICS:
+    for name in (*OBJECT_METRICS, *CATEGORY_STATISTICS):
         values = [out[c][name] for c in present if name in out[c]]
         if values:
             overall[name] = float(np.mean(values))
@@ -111,8 +134,43 @@ def aggregate(records: Sequence[Mapping[str, Any]], categories: Sequence[str]) -
         values = [r[name] for r in records if name in r and np.isfinite(r[name])]
         if values:
             everything[name] = float(np.mean(values))
+    everything.update(_category_statistics(records))
     out["all_objects"] = everything
     return out
+
+
+def _category_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    out = {}
+    for name, (metric, statistic) in CATEGORY_STATISTICS.items():
+        values = [r[metric] for r in rows if metric in r and np.isfinite(r[metric])]
+        if values:
+            out[name] = float(statistic(values))
+    return out
+
+
+def size_depth_bound(records: Sequence[Mapping[str, Any]], categories: Sequence[str]) -> dict:
+    """What a masked crop of a generated object can reveal (:mod:`glissando.synth.bounds`), in
+    the shape of :func:`aggregate`: per category the lowest expected ``scale_err_pct`` of any
+    predictor that cannot see the size and the mean ``trans_err_cm`` it leaves on these
+    objects (true ``t``, ``s``), with ``overall`` the mean over categories. Only for datasets
+    the generator wrote (`glissando.synth.generate.is_generated_dataset`)."""
+    from glissando.synth.bounds import scale_error_bound, translation_error_bound_cm
+
+    rows = []
+    for record in records:
+        category = record["category"]
+        rows.append(
+            {
+                "category": category,
+                "scale_err_pct": 100.0 * scale_error_bound(category),
+                "trans_err_cm": float(
+                    translation_error_bound_cm(record["t"], [record["s"]], category)[0]
+                ),
+            }
+        )
+    bound = aggregate(rows, categories)
+    bound.pop("all_objects", None)
+    return bound
 
 
 def records_by_image(records: Sequence[Mapping[str, Any]]) -> dict[str, list]:

@@ -59,8 +59,10 @@ def category_table(
     metric: str,
     kind: str = "num",
     second_metric: str | None = None,
+    more_metrics: Sequence[str] = (),
 ) -> str:
-    """Rows = methods, columns = categories + overall, cells = ``metric`` (``a/b`` with a second).
+    """Rows = methods, columns = categories + overall, cells = ``metric`` (``a/b`` with a second,
+    ``a/b/c...`` with ``more_metrics``).
 
     ``methods[name][category or "overall"][metric]`` holds the values.
     """
@@ -71,8 +73,8 @@ def category_table(
         for column in [*categories, "overall"]:
             values = per_category.get(column, {})
             cell = format_value(values.get(metric), kind)
-            if second_metric is not None:
-                cell += "/" + format_value(values.get(second_metric), kind)
+            for other in ([second_metric] if second_metric else []) + list(more_metrics):
+                cell += "/" + format_value(values.get(other), kind)
             row.append(cell)
         rows.append(row)
     return markdown_table(headers, rows)
@@ -145,7 +147,16 @@ def model_variant(config) -> str:
     return ", ".join(parts)
 
 
-def _method_tables(methods: Mapping[str, Mapping], categories: Sequence[str]) -> str:
+#: The row of the size and translation tables for `glissando.evaluation.records.size_depth_bound`.
+BOUND_LABEL = "bound: best predictor that cannot see the size (masked crops, generated data)"
+
+
+def _method_tables(
+    methods: Mapping[str, Mapping],
+    categories: Sequence[str],
+    bound: Mapping[str, Mapping] | None = None,
+) -> str:
+    with_bound = {**methods, BOUND_LABEL: bound} if bound else methods
     text = (
         "### Shape: Chamfer x1000 (squared distances, two directions summed; lower is better)\n\n"
     )
@@ -159,9 +170,25 @@ def _method_tables(methods: Mapping[str, Mapping], categories: Sequence[str]) ->
     text += "\n### Pose: 10deg10cm accuracy (higher is better)\n\n"
     text += category_table(methods, categories, "acc_10deg10cm", "pct")
     text += "\n### Pose errors: mean rotation error (deg) / mean translation error (cm)\n\n"
-    text += category_table(methods, categories, "rot_err_deg", second_metric="trans_err_cm")
+    text += category_table(with_bound, categories, "rot_err_deg", second_metric="trans_err_cm")
+    text += "\n### Rotation: median error (deg)\n\n"
+    text += category_table(methods, categories, "rot_err_median_deg")
+    text += "\n### Rotation: share of objects under 10 / 20 / 30 deg\n\n"
+    text += category_table(
+        methods,
+        categories,
+        "rot_under_10deg",
+        "pct",
+        second_metric="rot_under_20deg",
+        more_metrics=("rot_under_30deg",),
+    )
+    text += (
+        "\n### Scale-agnostic pose (LaPose): translation error in box diagonals "
+        "`||t_hat/s_hat - t/s||` / 10deg & 0.2 diagonals\n\n"
+    )
+    text += category_table(methods, categories, "trans_err_diag", second_metric="acc_10deg_0.2d")
     text += "\n### Size: mean relative scale error (%)\n\n"
-    text += category_table(methods, categories, "scale_err_pct")
+    text += category_table(with_bound, categories, "scale_err_pct")
     return text
 
 
@@ -341,13 +368,16 @@ def write_report(
     pix3d: Mapping[str, Any] | None = None,
     detections: Mapping[str, Any] | None = None,
     occlusion_protocol: Mapping[str, Any] | None = None,
+    bound: Mapping[str, Any] | None = None,
 ) -> Path:
     """``report.md`` in the paper's table layout with the figures embedded: the per-method
     aggregates of ``methods`` (:func:`glissando.evaluation.records.aggregate`), the NOCS mAP
     results of ``maps``, the occlusion rows and the figure paths (relative to ``out_dir``);
     ``pix3d`` is the paper's Table 4 section (:func:`glissando.evaluation.pix3d.table4`) for a
     Pix3D split; ``detections`` the detection protocol's section of metrics.json
-    (:func:`glissando.evaluation.detections.detection_section`)."""
+    (:func:`glissando.evaluation.detections.detection_section`); ``bound`` the size and depth
+    bound of generated data (:func:`glissando.evaluation.records.size_depth_bound`), a row of
+    the translation and size tables."""
     lines = [f"# Glissando evaluation: {summary['split']}\n"]
     lines.append(
         f"Checkpoint `{summary['checkpoint']}`, data `{summary['data']}`, split "
@@ -377,7 +407,7 @@ def write_report(
             f"over categories): {format_value(accuracy, 'pct')}.\n"
         )
     lines.append("\n## Per category (paper Tables 1-2 layout)\n")
-    lines.append(_method_tables(methods, categories))
+    lines.append(_method_tables(methods, categories, bound))
     lines.append(
         "\n## NOCS mAP, ground-truth masks (the paper's protocol)\n\nEvery object cropped with "
         "its ground-truth mask, one prediction per object with its true class and score 1. "

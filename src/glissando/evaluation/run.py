@@ -45,8 +45,9 @@ from glissando.evaluation.figures import figure_records, write_figures
 from glissando.evaluation.ground_truth_masks import MODEL_LABEL
 from glissando.evaluation.occlusion import OCCLUSION_IMAGES, occlusion_study
 from glissando.evaluation.pages import write_report_page
-from glissando.evaluation.records import json_ready
+from glissando.evaluation.records import json_ready, size_depth_bound
 from glissando.evaluation.report import model_variant, write_report
+from glissando.synth.generate import is_generated_dataset
 
 #: ``evaluate(train_split=...)``: fit the category-mean baseline on the checkpoint's own
 #: training splits (``data.train_splits`` of its config).
@@ -175,6 +176,7 @@ def metrics_document(
     figure_paths: Mapping,
     pix3d_table: Mapping | None,
     detection_section: Mapping | None,
+    bound: Mapping | None = None,
 ) -> dict:
     """The content of ``metrics.json``, JSON-ready (:func:`glissando.evaluation.records.
     json_ready`): the sections in their order, the optional ones only when present."""
@@ -191,6 +193,8 @@ def metrics_document(
         document["pix3d_table4"] = pix3d_table
     if detection_section is not None:
         document["detections"] = detection_section
+    if bound is not None:
+        document["size_depth_bound"] = bound
     return json_ready(document)
 
 
@@ -347,6 +351,10 @@ def evaluate(
     if is_pix3d:
         fitted_on = train_splits if train_set is not None else ()
         pix3d_table = pix3d_section(methods, split, records, fitted_on)
+    bound = None
+    if is_generated_dataset(data_root) and not is_pix3d:
+        # Generated data: what a masked crop can reveal of the size and depth, beside them.
+        bound = size_depth_bound(records, present)
     metrics_out = metrics_document(
         summary,
         methods,
@@ -356,6 +364,7 @@ def evaluate(
         figure_paths,
         pix3d_table,
         detection_section,
+        bound,
     )
     (out_dir / "metrics.json").write_text(json.dumps(metrics_out, indent=2))
     write_report(
@@ -369,6 +378,7 @@ def evaluate(
         pix3d=metrics_out.get("pix3d_table4"),
         detections=metrics_out.get("detections"),
         occlusion_protocol=occlusion_info,
+        bound=bound,
     )
     samples = figure_records(records, 6) if figures else []
     write_report_page(out_dir / "report.html", out_dir / "report.md", records, present, samples)

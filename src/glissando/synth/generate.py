@@ -71,7 +71,8 @@ __all__ = [
 GENERATOR_VERSION = 1
 # Pixels of a mug's handle (canonical x beyond the body) needed to call the handle visible.
 _HANDLE_VISIBLE_MIN_PIXELS = 10
-_MANIFEST = "glissando_synth.json"
+#: The manifest a generated dataset root holds (generator version and arguments).
+MANIFEST = "glissando_synth.json"
 
 # --------------------------------------------------------------------------------------------
 # rendering and writing
@@ -209,7 +210,7 @@ def _frame_complete(out: Path, split: str, scene: int, image: int) -> bool:
 
 def _check_out(out: Path, config: GenerateConfig) -> bool:
     """Create or validate OUT; returns True when resuming an earlier run with the same arguments."""
-    manifest = out / _MANIFEST
+    manifest = out / MANIFEST
     wanted = {
         "generator": "glissando.synth",
         "version": GENERATOR_VERSION,
@@ -245,9 +246,7 @@ def _check_out(out: Path, config: GenerateConfig) -> bool:
             )
         return True
     if out.exists() and any(out.iterdir()):
-        raise UserError(
-            f"OUT {out} is not empty and has no {_MANIFEST}: use an empty or new folder"
-        )
+        raise UserError(f"OUT {out} is not empty and has no {MANIFEST}: use an empty or new folder")
     out.mkdir(parents=True, exist_ok=True)
     tmp = manifest.with_name(manifest.name + ".tmp")
     tmp.write_text(json.dumps(wanted, indent=2, sort_keys=True) + "\n")
@@ -277,6 +276,11 @@ def _write_models(out: Path, config: GenerateConfig, library: ShapeLibrary) -> i
                 write_camera_obj(library.shape(("instance", category, split, index)), folder)
                 written += 1
     return written
+
+
+def is_generated_dataset(root) -> bool:
+    """Whether ``root`` is a dataset this generator wrote (it holds the :data:`MANIFEST`)."""
+    return (Path(root) / MANIFEST).is_file()
 
 
 def generate_dataset(
