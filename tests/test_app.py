@@ -235,6 +235,9 @@ def test_app_end_to_end_in_the_browser(served, predictor, scene):
             return driver.find_element(By.TAG_NAME, "body").text
 
         wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#image-input input[type=file]"))
+        # The page renders its components one by one: on a loaded machine the button can come
+        # after the file input.
+        wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#run"))
         # Run with nothing uploaded: a message, not a trace.
         find("#run").click()
         wait.until(lambda d: "no image: upload an image first" in body_text())
