@@ -99,6 +99,15 @@ CASES: dict[str, Case] = {
         _predict("--detections {dets_rle_overflow}"), 2, r"RLE counts sum to"
     ),
     "predict/detections-empty": Case(_predict("--detections {dets_empty}"), 2, r"no objects"),
+    "predict/detections-rle-size-null": Case(
+        _predict("--detections {dets_rle_size_null}"), 2, r"detection 0 .*'size' must be \[H, W\]"
+    ),
+    "predict/detections-rle-size-text": Case(
+        _predict("--detections {dets_rle_size_text}"), 2, r"detection 0 .*'size' must be \[H, W\]"
+    ),
+    "predict/detections-rle-huge": Case(
+        _predict("--detections {dets_rle_huge}"), 2, r"RLE size 200000x200000 .*does not match"
+    ),
     # --- predict: models and output paths --------------------------------------------------------
     "predict/model-missing": Case(_predict("--box 1 1 5 5", model="{tmp}/nothing"), 2, r"nothing"),
     "predict/model-random-onnx": Case(
@@ -309,6 +318,16 @@ class Inputs:
 
     def make_dets_rle_overflow(self, path: Path) -> Path:
         return self._json(path, [{"segmentation": {"size": [120, 160], "counts": [10**12]}}])
+
+    def make_dets_rle_size_null(self, path: Path) -> Path:
+        return self._json(path, [{"segmentation": {"size": [None, 5], "counts": [5]}}])
+
+    def make_dets_rle_size_text(self, path: Path) -> Path:
+        return self._json(path, [{"segmentation": {"size": ["abc", "def"], "counts": "ab"}}])
+
+    def make_dets_rle_huge(self, path: Path) -> Path:  # 37 GiB if decoded
+        rle = {"size": [200_000, 200_000], "counts": [200_000**2]}
+        return self._json(path, [{"segmentation": rle}])
 
     def make_dets_empty(self, path: Path) -> Path:
         return self._json(path, [])

@@ -10,12 +10,10 @@ from PIL import Image
 
 from glissando.errors import UserError
 from glissando.predict_io import (
-    counts_to_rle_string,
     masks_from_label_image,
     read_detections,
     rle_decode,
     rle_encode,
-    rle_string_to_counts,
     write_ply,
 )
 
@@ -52,20 +50,10 @@ def test_rle_round_trips_compressed_and_uncompressed(height, width):
         assert uncompressed["size"] == [height, width]
         compressed = rle_encode(mask, compressed=True)
         assert isinstance(compressed["counts"], str)
-        np.testing.assert_array_equal(rle_decode(uncompressed), mask)
-        np.testing.assert_array_equal(rle_decode(compressed), mask)
-        np.testing.assert_array_equal(rle_decode(json.loads(json.dumps(compressed))), mask)
-
-
-def test_rle_string_codec_on_hand_computed_examples():
-    # Small counts are single characters '0' + count; 40 needs two 5-bit groups (8 | more, 1);
-    # from the fourth count on, differences to the count two places back are stored: 2 - 5 = -3
-    # is the group 29 (sign bit set), character '0' + 29 = 'M'.
-    assert counts_to_rle_string([2, 3, 4]) == "234"
-    assert counts_to_rle_string([1, 40, 2]) == "1X12"
-    assert counts_to_rle_string([5, 5, 5, 2]) == "555M"
-    for counts in ([2, 3, 4], [1, 40, 2], [5, 5, 5, 2], [0, 1000000, 3, 999999, 1, 1]):
-        assert rle_string_to_counts(counts_to_rle_string(counts)) == counts
+        hw = (height, width)
+        np.testing.assert_array_equal(rle_decode(uncompressed, hw), mask)
+        np.testing.assert_array_equal(rle_decode(compressed, hw), mask)
+        np.testing.assert_array_equal(rle_decode(json.loads(json.dumps(compressed)), hw), mask)
 
 
 # A 50x70 mask's compressed RLE as written by pycocotools (quoted in the README of the public
@@ -80,19 +68,18 @@ PYCOCOTOOLS_50x70 = (
 
 
 def test_rle_decodes_a_string_written_by_pycocotools():
-    counts = rle_string_to_counts(PYCOCOTOOLS_50x70)
-    # A wrong decoder (delta rule, sign extension, 5-bit groups) would not land on H * W exactly.
-    assert sum(counts) == 50 * 70 and min(counts) >= 0
-    assert counts_to_rle_string(counts) == PYCOCOTOOLS_50x70  # our encoder writes the same
-    mask = rle_decode({"size": [50, 70], "counts": PYCOCOTOOLS_50x70})
-    assert mask.shape == (50, 70)
+    mask = rle_decode({"size": [50, 70], "counts": PYCOCOTOOLS_50x70}, (50, 70))
+    assert mask.shape == (50, 70) and mask.any() and not mask.all()
+    # The same string read as bytes, as pycocotools returns it, decodes the same.
+    bytes_rle = {"size": [50, 70], "counts": PYCOCOTOOLS_50x70.encode()}
+    np.testing.assert_array_equal(rle_decode(bytes_rle, (50, 70)), mask)
     assert rle_encode(mask)["counts"] == PYCOCOTOOLS_50x70
 
 
 def test_rle_column_major_order():
     mask = np.array([[0, 1], [0, 1], [1, 0]], dtype=bool)  # column 0: 0 0 1, column 1: 1 1 0
     assert rle_encode(mask, compressed=False)["counts"] == [2, 3, 1]
-    np.testing.assert_array_equal(rle_decode({"size": [3, 2], "counts": [2, 3, 1]}), mask)
+    np.testing.assert_array_equal(rle_decode({"size": [3, 2], "counts": [2, 3, 1]}, (3, 2)), mask)
 
 
 @pytest.mark.parametrize(
@@ -103,11 +90,36 @@ def test_rle_column_major_order():
         ({"size": [2], "counts": [4]}, "size"),
         ({"counts": [4]}, "COCO RLE"),
         ({"size": [2, 2], "counts": "\x7f"}, "invalid"),
+        ({"size": [2, 2], "counts": [1.5, 2.5]}, "must be integers"),
+        ({"size": [2, 2], "counts": {"a": 1}}, "list of run lengths or a compressed string"),
+        ({"size": [None, 2], "counts": [4]}, r"'size' must be \[H, W\], two integers"),
+        ({"size": ["abc", "def"], "counts": [4]}, r"'size' must be \[H, W\], two integers"),
+        ({"size": [True, 2], "counts": [4]}, "two integers"),
+        ({"size": [2, 3], "counts": [6]}, r"RLE size 3x2 \(W x H\) does not match .* 2x2"),
+        ({"size": [2, 2], "counts": "1"}, "runs do not cover H\\*W = 4"),  # ends early
+        ({"size": [2, 2], "counts": "9"}, "invalid RLE for a 2x2 mask"),  # runs past the end
+        ({"size": [2, 2], "counts": "0P"}, "invalid compressed RLE"),  # ends inside a count
     ],
 )
 def test_bad_rle_is_rejected(rle, message):
     with pytest.raises(UserError, match=message):
-        rle_decode(rle)
+        rle_decode(rle, (2, 2))
+
+
+def test_rle_size_is_checked_against_the_image_before_any_allocation():
+    """A 200000 x 200000 RLE (37 GiB decoded) on a 60 x 80 image is refused from its size,
+    before anything of its size is allocated."""
+    import tracemalloc
+
+    rle = {"size": [200_000, 200_000], "counts": [200_000 * 200_000]}
+    tracemalloc.start()
+    try:
+        with pytest.raises(UserError, match="RLE size 200000x200000 .* does not match"):
+            rle_decode(rle, (60, 80))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 10_000_000
 
 
 def test_read_detections_boxes_rle_and_mask_files(tmp_path):

@@ -9,7 +9,6 @@ import contextlib
 import dataclasses
 import math
 import warnings
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -141,99 +140,104 @@ def check_boxes(boxes, image_hw: tuple[int, int]) -> list[np.ndarray]:
 
 
 # ------------------------------------------------------------------------------------------------
-# COCO run-length encoding (masks in detection files)
+# COCO run-length encoding (masks in detection files), through pycocotools' mask API
 
 
-def rle_string_to_counts(text: str) -> list[int]:
-    """Decode COCO's compressed RLE string (pycocotools ``rleFrString``): each count is a
-    little-endian sequence of 5-bit groups in characters ``48 + group`` (bit 5 = more groups
-    follow, bit 4 of the last group = sign), and counts after the third are stored as differences
-    from the count two places before."""
-    counts: list[int] = []
-    position = 0
-    while position < len(text):
-        value, shift, more = 0, 0, True
-        while more:
-            if position >= len(text):
-                raise ValueError("compressed RLE string ends inside a count")
-            code = ord(text[position]) - 48
-            if not 0 <= code < 64:
-                raise ValueError(f"invalid character {text[position]!r} in compressed RLE")
-            value |= (code & 0x1F) << shift
-            more = bool(code & 0x20)
-            position += 1
-            shift += 5
-            if not more and code & 0x10:
-                value |= -1 << shift  # sign-extend
-        if len(counts) > 2:
-            value += counts[-2]
-        counts.append(value)
-    return counts
+def _rle_size(size, image_hw: tuple[int, int], name: str) -> tuple[int, int]:
+    """An RLE's ``size`` checked (two integers) and compared with the image's ``(H, W)`` before
+    anything is decoded or allocated."""
+    ok = isinstance(size, list | tuple) and len(size) == 2
+    if not (ok and all(isinstance(v, int) and not isinstance(v, bool) for v in size)):
+        raise UserError(f"{name}: 'size' must be [H, W], two integers, got {size!r}")
+    height, width = int(size[0]), int(size[1])
+    if (height, width) != tuple(image_hw):
+        raise UserError(
+            f"{name}: RLE size {width}x{height} (W x H) does not match the image size "
+            f"{image_hw[1]}x{image_hw[0]}"
+        )
+    return height, width
 
 
-def counts_to_rle_string(counts: Sequence[int]) -> str:
-    """Inverse of :func:`rle_string_to_counts` (pycocotools ``rleToString``)."""
-    chars = []
-    for i, count in enumerate(counts):
-        value = int(count) - (int(counts[i - 2]) if i > 2 else 0)
-        more = True
-        while more:
-            code = value & 0x1F
-            value >>= 5  # arithmetic shift: negative values tend to -1
-            more = value != -1 if code & 0x10 else value != 0
-            if more:
-                code |= 0x20
-            chars.append(chr(code + 48))
-    return "".join(chars)
-
-
-def rle_decode(rle: dict, name: str = "segmentation") -> np.ndarray:
-    """COCO RLE -> ``(H, W)`` bool mask.
+def rle_decode(rle, image_hw: tuple[int, int], name: str = "segmentation") -> np.ndarray:
+    """COCO RLE -> ``(H, W)`` bool mask, for an image of ``image_hw = (H, W)``.
 
     Args:
         rle: ``{"size": [H, W], "counts": [...]}`` (uncompressed: run lengths alternating
             background / object, starting with background, over the mask in column-major order)
             or ``{"size": [H, W], "counts": "..."}`` (compressed string, as pycocotools writes).
+        image_hw: the image's ``(H, W)``; ``size`` must equal it. It is checked before decoding,
+            so the allocation is bounded by the image (itself at most `MAX_IMAGE_PIXELS`).
         name: how error messages call the RLE.
+
+    Decoding is pycocotools' (``mask.decode``); every malformed RLE (wrong types, runs that do not
+    cover ``H * W`` pixels exactly, characters outside the encoding) is a `UserError` naming it.
     """
+    from pycocotools import mask as coco_mask
+
     if not isinstance(rle, dict) or "size" not in rle or "counts" not in rle:
         raise UserError(f"{name}: expected a COCO RLE {{'size': [H, W], 'counts': ...}}")
-    size = rle["size"]
-    if not (isinstance(size, list | tuple) and len(size) == 2 and all(int(v) >= 0 for v in size)):
-        raise UserError(f"{name}: 'size' must be [H, W], got {size!r}")
-    height, width = int(size[0]), int(size[1])
+    height, width = _rle_size(rle["size"], image_hw, name)
     counts = rle["counts"]
-    try:
-        if isinstance(counts, bytes):
-            counts = counts.decode("ascii")
-        if isinstance(counts, str):
-            counts = rle_string_to_counts(counts)
-        counts = np.asarray(counts, dtype=np.int64)
-    except (ValueError, TypeError, UnicodeDecodeError) as err:
-        raise UserError(f"{name}: invalid RLE counts ({err})") from err
-    if counts.ndim != 1 or (counts < 0).any():
-        raise UserError(f"{name}: RLE counts must be non-negative run lengths")
-    if int(counts.sum()) != height * width:
+    if isinstance(counts, list):
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in counts):
+            raise UserError(f"{name}: uncompressed RLE counts must be integers")
+        if any(v < 0 for v in counts):
+            raise UserError(f"{name}: RLE counts must be non-negative run lengths")
+        if sum(counts) != height * width:
+            raise UserError(
+                f"{name}: RLE counts sum to {sum(counts)}, expected H*W = {height * width}"
+            )
+        compressed = coco_mask.frPyObjects({"size": [height, width], "counts": counts}, *image_hw)
+    elif isinstance(counts, str | bytes):
+        text = counts.encode("latin-1", "replace") if isinstance(counts, str) else counts
+        # pycocotools reads 6-bit groups '0' + g (bit 5: more groups follow) up to the end.
+        if not text or any(not 48 <= c < 112 for c in text) or (text[-1] - 48) & 0x20:
+            raise UserError(
+                f"{name}: invalid compressed RLE counts (expected pycocotools' string of "
+                f"characters '0'..'o', got {counts[:40]!r})"
+            )
+        compressed = {"size": [height, width], "counts": text}
+    else:
         raise UserError(
-            f"{name}: RLE counts sum to {int(counts.sum())}, expected H*W = {height * width}"
+            f"{name}: RLE counts must be a list of run lengths or a compressed string, "
+            f"got {type(counts).__name__}"
         )
-    values = np.repeat((np.arange(len(counts)) % 2).astype(bool), counts)
-    return values.reshape(width, height).T  # column-major (Fortran) order
+    try:
+        with warnings.catch_warnings():  # pycocotools' NumPy 2 copy-keyword notice
+            warnings.simplefilter("ignore", DeprecationWarning)
+            mask = coco_mask.decode(compressed)
+    except ValueError as err:  # runs past H*W pixels
+        raise UserError(f"{name}: invalid RLE for a {width}x{height} mask ({err})") from err
+    # pycocotools leaves pixels after runs that end early undefined; its own (canonical) encoding
+    # of the decoded mask equals a string exactly when the string's runs cover H*W pixels.
+    if not isinstance(counts, list) and (
+        coco_mask.encode(np.asfortranarray(mask))["counts"] != compressed["counts"]
+    ):
+        raise UserError(
+            f"{name}: invalid RLE for a {width}x{height} mask (its runs do not cover H*W = "
+            f"{height * width} pixels, or it is not pycocotools' encoding)"
+        )
+    return mask.astype(bool)
 
 
 def rle_encode(mask: np.ndarray, compressed: bool = True) -> dict:
-    """``(H, W)`` mask -> COCO RLE (compressed string, or uncompressed list of counts)."""
+    """``(H, W)`` mask -> COCO RLE: pycocotools' compressed string (JSON-ready ``str``), or the
+    uncompressed list of run lengths (column-major, starting with background)."""
+    from pycocotools import mask as coco_mask
+
     mask = np.asarray(mask).astype(bool)
     if mask.ndim != 2:
         raise ValueError(f"mask: expected (H, W), got {mask.shape}")
+    size = [int(mask.shape[0]), int(mask.shape[1])]
+    if compressed:
+        counts = coco_mask.encode(np.asfortranarray(mask, dtype=np.uint8))["counts"]
+        return {"size": size, "counts": counts.decode("ascii")}
     flat = mask.T.reshape(-1)  # column-major
     changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    bounds = np.concatenate([[0], changes, [flat.size]])
-    runs = np.diff(bounds).tolist()
+    runs = np.diff(np.concatenate([[0], changes, [flat.size]])).tolist()
     if flat.size and flat[0]:
         runs = [0] + runs  # runs start with background
-    counts = counts_to_rle_string(runs) if compressed else [int(r) for r in runs]
-    return {"size": [int(mask.shape[0]), int(mask.shape[1])], "counts": counts}
+    return {"size": size, "counts": [int(r) for r in runs]}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -288,7 +292,7 @@ def read_detections(path: str | Path, image_hw: tuple[int, int]) -> list[Detecti
         mask = None
         segmentation = entry.get("segmentation")
         if isinstance(segmentation, dict):
-            mask = rle_decode(segmentation, f"{name} segmentation")
+            mask = rle_decode(segmentation, image_hw, f"{name} segmentation")
         elif isinstance(segmentation, str):
             mask_path = Path(segmentation)
             mask = (
