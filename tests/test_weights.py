@@ -236,3 +236,43 @@ def test_cli_converts_a_training_checkpoint(tmp_path, capsys):
     args = ["export", str(tmp_path / "junk.ckpt"), "--format", "safetensors", "--out", str(out)]
     assert cli.main(args) == 2
     assert "junk.ckpt" in capsys.readouterr().err
+
+
+def test_config_asking_for_more_than_its_file_holds_is_refused_before_allocation(tmp_path):
+    """A config.json (or checkpoint) asking for 2e9 points would make a 144 GB decoder: the
+    tensor shapes are compared on a meta-device model first, and the message names the tensor."""
+    model = _random_model()
+    save_pretrained(model, tmp_path / "w", CATEGORIES)
+    config_path = tmp_path / "w" / "config.json"
+    meta = json.loads(config_path.read_text())
+    meta["model"]["num_points"] = 2_000_000_000
+    config_path.write_text(json.dumps(meta))
+    with pytest.raises(UserError, match=r"config\.json|model\.safetensors: tensor .* has shape"):
+        load_pretrained(tmp_path / "w")
+    checkpoint = _fake_checkpoint(model, tmp_path / "big.ckpt")
+    data = torch.load(checkpoint, weights_only=True)
+    data["hyper_parameters"]["model"]["num_points"] = 2_000_000_000
+    torch.save(data, checkpoint)
+    with pytest.raises(UserError, match=r"big\.ckpt: tensor .* has shape"):
+        load_training_checkpoint(checkpoint)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"\x89PNG\r\n\x1a\n" + bytes(100), "it is a PNG image"),
+        (b"\x08\x08\x12\x07pytorch" + bytes(50), "it is an ONNX model"),
+        (bytes(range(250, 256)) * 20, "not a known format .*fa fb fc fd"),
+        (b"model: {preset: demo}\n", "it is a text file"),
+        (b"", "the file is empty"),
+        (b"\x80\x02" + bytes(30), "not a readable PyTorch checkpoint .corrupt or truncated"),
+    ],
+)
+def test_files_that_are_not_checkpoints_say_what_they_are(tmp_path, content, message):
+    """Random bytes, an image or an ONNX model given as a checkpoint: the message says what the
+    file is, not that it holds pickled code (it holds none)."""
+    path = tmp_path / "thing.ckpt"
+    path.write_bytes(content)
+    with pytest.raises(UserError, match=rf"thing\.ckpt: .*{message}") as error:
+        load_training_checkpoint(path)
+    assert "pickled objects" not in str(error.value) and "refused" not in str(error.value)

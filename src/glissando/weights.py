@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from pathlib import Path
 from typing import Any
@@ -240,10 +241,18 @@ def load_state_dict_file(path: str | Path) -> dict:
 
 
 def _build_model(config, state: dict, source: Path):
+    """The network of ``config`` with the weights ``state`` read from ``source``. The names,
+    shapes and dtypes are compared on a model built on the meta device (no memory), so a config
+    that asks for more than its file holds (2e9 points: a 144 GB decoder) is refused before
+    anything of its size is allocated; the real model is then as large as the file's tensors."""
+    import torch
+
     from glissando.model import GlissandoNet
 
-    model = GlissandoNet(config)
-    expected = model.state_dict()
+    with torch.device("meta"):
+        expected = GlissandoNet(config).state_dict()
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise UserError(f"{source}: the weights are not a mapping of names to tensors")
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     if missing or unexpected:
@@ -260,6 +269,7 @@ def _build_model(config, state: dict, source: Path):
             )
         if not tensor.dtype.is_floating_point and expected[name].dtype.is_floating_point:
             raise UserError(f"{source}: tensor {name!r} has dtype {tensor.dtype}, expected float")
+    model = GlissandoNet(config)
     model.load_state_dict(state, strict=True)
     model.eval()
     return model
@@ -299,9 +309,61 @@ def load_pretrained(folder: str | Path) -> tuple[Any, dict]:
     return model, meta
 
 
+#: File signatures of what is often passed where a checkpoint is expected, for the message.
+_OTHER_FORMATS = (
+    (b"\x89PNG\r\n\x1a\n", "a PNG image"),
+    (b"\xff\xd8\xff", "a JPEG image"),
+    (b"GIF8", "a GIF image"),
+    (b"\x1f\x8b", "a gzip archive"),
+    (b"\x93NUMPY", "a NumPy .npy array"),
+)
+
+
+def describe_file(path: Path, head: bytes) -> str:
+    """What a file that is not a PyTorch checkpoint looks like, from its first bytes (for
+    messages): an image, an ONNX model, a safetensors file, text, or unknown bytes."""
+    for signature, name in _OTHER_FORMATS:
+        if head.startswith(signature):
+            return name
+    if len(head) >= 10 and head[8:10] == b'{"' and struct.unpack("<Q", head[:8])[0] < 1 << 30:
+        return f"a safetensors file (a weights folder holds it beside its {CONFIG_FILE})"
+    # ONNX ModelProto: field 1 (ir_version) first, then the producer's name.
+    if head[:1] == b"\x08" and (path.suffix == ".onnx" or b"pytorch" in head[:64]):
+        return "an ONNX model (glissando predict runs it; this needs a training checkpoint)"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return f"not a known format (it starts with the bytes {head[:8].hex(' ')})"
+    if text.lstrip().startswith(("{", "[")):
+        return "a JSON text file"
+    return "a text file"
+
+
+def _pickle_globals(data: bytes) -> list[str]:
+    """The ``module.name`` globals a pickle references, read from its opcodes without running
+    anything (``pickletools``); empty when it references none or is not a readable pickle."""
+    import pickletools
+
+    names: list[str] = []
+    strings: list[str] = []
+    try:
+        for opcode, arg, _ in pickletools.genops(data):
+            if isinstance(arg, str):
+                strings.append(arg)
+            if opcode.name in ("GLOBAL", "INST"):
+                names.append(str(arg).replace(" ", "."))
+            elif opcode.name == "STACK_GLOBAL" and len(strings) >= 2:
+                names.append(f"{strings[-2]}.{strings[-1]}")
+    except Exception:  # noqa: BLE001 - a corrupt pickle: whatever was read so far
+        pass
+    return names
+
+
 def read_torch_checkpoint(path: str | Path) -> Any:
-    """``torch.load(path, weights_only=True)`` with every failure a `UserError` naming the file:
-    missing, a folder, empty or truncated, foreign, or holding pickled objects beyond tensors."""
+    """``torch.load(path, weights_only=True)`` with every failure a `UserError` naming the file
+    and saying what it is: missing, a folder, empty, another kind of file (an image, an ONNX
+    model, text: told from its first bytes, never handed to the unpickler), truncated or corrupt,
+    or a pickle that references code (the global is named; nothing is run)."""
     path = Path(path)
     import pickle
 
@@ -313,18 +375,40 @@ def read_torch_checkpoint(path: str | Path) -> Any:
             "glissando predict / export; evaluate takes the training .ckpt)"
         )
     try:
-        return torch.load(str(path), weights_only=True, map_location="cpu")
+        with path.open("rb") as handle:
+            head = handle.read(64)
     except FileNotFoundError as err:
         raise UserError(f"{path}: file not found") from err
+    except OSError as err:
+        raise UserError(f"{path}: cannot read ({err.strerror or err})") from err
+    expected = "a PyTorch checkpoint (.ckpt, written by glissando train) was expected"
+    if not head:
+        raise UserError(f"{path}: not a readable PyTorch checkpoint: the file is empty; {expected}")
+    # torch.save writes a zip archive; older PyTorch versions a pickle (protocol 2, 0x80 0x02).
+    if not (head.startswith(b"PK\x03\x04") or head.startswith(b"\x80")):
+        raise UserError(
+            f"{path}: not a PyTorch checkpoint: it is {describe_file(path, head)}; {expected}"
+        )
+    try:
+        return torch.load(str(path), weights_only=True, map_location="cpu")
     except pickle.UnpicklingError as err:
         text = str(err)
-        if "weights_only" in text or "Weights only" in text:
+        unsupported = re.search(r"Unsupported global: GLOBAL ([\w.]+)", text)
+        names = [unsupported.group(1)] if unsupported else []
+        if not names and head.startswith(b"\x80"):
+            names = _pickle_globals(path.read_bytes())
+        if names:
             raise UserError(
-                f"{path}: refused to load: the checkpoint contains pickled objects or code "
-                f"beyond plain tensors and Python types (torch.load weights_only=True rejected "
-                f"it); Glissando never unpickles arbitrary objects"
+                f"{path}: refused to load: the checkpoint's pickle references "
+                f"{', '.join(sorted(set(names))[:3])}, beyond plain tensors and Python types "
+                "(torch.load weights_only=True rejected it); Glissando never unpickles "
+                "arbitrary objects"
             ) from err
-        raise UserError(f"{path}: not a PyTorch checkpoint ({err})") from err
+        match = re.search(r"WeightsUnpickler error:\s*(.+)", text)
+        reason = match.group(1).strip() if match else text.strip().splitlines()[-1]
+        raise UserError(
+            f"{path}: not a readable PyTorch checkpoint (corrupt or truncated: {reason})"
+        ) from err
     except Exception as err:  # a foreign file breaks the unpickler in many ways (KeyError, ...)
         raise UserError(
             f"{path}: not a readable PyTorch checkpoint ({type(err).__name__}: {err})"
@@ -358,7 +442,7 @@ def model_from_training_checkpoint(checkpoint: Any, path: str | Path) -> tuple[A
     from glissando.model import GlissandoConfig
 
     path = Path(path)
-    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
+    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
         raise UserError(f"{path}: not a Glissando training checkpoint (no 'state_dict')")
     hparams = checkpoint.get("hyper_parameters")
     if not isinstance(hparams, dict) or not isinstance(hparams.get("model"), dict):
@@ -372,7 +456,7 @@ def model_from_training_checkpoint(checkpoint: Any, path: str | Path) -> tuple[A
     state = {
         key[len(CHECKPOINT_PREFIX) :]: value
         for key, value in checkpoint["state_dict"].items()
-        if key.startswith(CHECKPOINT_PREFIX)
+        if isinstance(key, str) and key.startswith(CHECKPOINT_PREFIX)
     }
     if not state:
         raise UserError(f"{path}: no '{CHECKPOINT_PREFIX}*' weights in the state_dict")
