@@ -55,6 +55,12 @@ CASES: dict[str, Case] = {
     ),
     "predict/box-outside": Case(_predict("--box 500 500 600 600"), 2, r"not inside"),
     "predict/box-empty": Case(_predict("--box 10 10 10 50"), 2, r"positive area"),
+    "predict/box-subpixel": Case(
+        _predict("--box 10 10 10.001 10.001"), 2, r"boxes\[0\].*at least 1 pixel"
+    ),
+    "predict/intrinsics-negative-exponent": Case(
+        _predict("--box 10 10 50 50", k="577.5 577.5 1e9 -1e9"), 2, r"--intrinsics: principal"
+    ),
     "predict/crop-margin": Case(
         _predict("--box 10 10 50 50 --crop-margin -0.99"), 2, r"crop_margin: expected"
     ),
@@ -109,6 +115,9 @@ CASES: dict[str, Case] = {
         _predict("--detections {dets_rle_huge}"), 2, r"RLE size 200000x200000 .*does not match"
     ),
     # --- predict: models and output paths --------------------------------------------------------
+    "predict/model-absurd-points": Case(
+        _predict("--box 1 1 5 5", model="{weights_absurd_points}"), 2, r"tensor .* has shape"
+    ),
     "predict/model-missing": Case(_predict("--box 1 1 5 5", model="{tmp}/nothing"), 2, r"nothing"),
     "predict/model-random-onnx": Case(
         _predict("--box 1 1 5 5", model="{random_onnx}"), 2, r"random\.onnx"
@@ -151,6 +160,20 @@ CASES: dict[str, Case] = {
     ),
     "evaluate/batch-size": Case(
         "evaluate {weights} --data {empty_dir} --out {out} --batch-size 0", 2, r"--batch-size"
+    ),
+    "evaluate/num-workers": Case(
+        "evaluate {weights} --data {empty_dir} --out {out} --num-workers -1",
+        2,
+        r"--num-workers must be >= 0",
+    ),
+    "evaluate/ckpt-is-an-image": Case(
+        "evaluate {image} --data {empty_dir} --out {out}", 2, r"image\.png: .*it is a PNG image"
+    ),
+    "evaluate/ckpt-is-onnx": Case(
+        "evaluate {onnx} --data {empty_dir} --out {out}", 2, r"\.onnx: .*it is an ONNX model"
+    ),
+    "evaluate/ckpt-random-bytes": Case(
+        "evaluate {random_ckpt} --data {empty_dir} --out {out}", 2, r"random\.ckpt: .*not a known"
     ),
     "evaluate/device": Case(
         "evaluate {weights} --data {empty_dir} --out {out} --device cuda:5", 2, r"--device"
@@ -243,6 +266,20 @@ class Inputs:
 
         torch.manual_seed(0)
         save_pretrained(GlissandoNet(GlissandoConfig.tiny()).eval(), path, CATEGORIES)
+        return path
+
+    def make_weights_absurd_points(self, path: Path) -> Path:  # 2e9 points: a 144 GB decoder
+        import shutil
+
+        shutil.copytree(self.get("weights"), path)
+        meta = json.loads((path / "config.json").read_text())
+        meta["model"]["num_points"] = 2_000_000_000
+        (path / "config.json").write_text(json.dumps(meta))
+        return path
+
+    def make_random_ckpt(self, path: Path) -> Path:
+        path = path.with_name("random.ckpt")
+        path.write_bytes(bytes(range(250, 256)) * 300)
         return path
 
     def make_onnx(self, path: Path) -> Path:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
+import re
 import sys
 from collections.abc import Sequence
 
@@ -20,6 +21,18 @@ from glissando import __version__
 from glissando.errors import UserError, write_crash_report
 
 SUPPRESS_HELP = "show the full traceback of an unexpected error"
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` that reads every negative number as a value, not an option:
+    argparse's own rule knows only ``-5`` and ``-.5``, so ``--intrinsics 577.5 577.5 1e9 -1e9``
+    was "expected 4 arguments". Sub-parsers are of the same class."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(
+            r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE
+        )
 
 
 def _command_modules() -> list[str]:
@@ -31,7 +44,7 @@ def _command_modules() -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="glissando",
         description=(
             "Category-level 6D pose, metric size and 3D shape from a single RGB image "

@@ -18,6 +18,9 @@ from glissando.errors import UserError
 #: A user box may overhang the image by this many pixels (detectors often report the corner
 #: convention, where the image spans [0, W]); the box is then clipped to the image.
 BOX_TOLERANCE_PX = 0.5
+#: Smallest box side accepted, in pixels: a box narrower than one pixel holds no object to see,
+#: and the crop-invariant depth of a sub-pixel crop puts the object metres to kilometres away.
+MIN_BOX_SIDE_PX = 1.0
 
 
 #: Largest image or mask accepted, in pixels (about 8K x 6K). Checked from the file's header
@@ -122,6 +125,11 @@ def check_boxes(boxes, image_hw: tuple[int, int]) -> list[np.ndarray]:
             raise UserError(f"{name}: box contains NaN or infinite values")
         if not (box[2] > box[0] and box[3] > box[1]):
             raise UserError(f"{name}: box must have x1 > x0 and y1 > y0 (positive area)")
+        if min(box[2] - box[0], box[3] - box[1]) < MIN_BOX_SIDE_PX:
+            raise UserError(
+                f"{name}: box is {box[2] - box[0]:g} x {box[3] - box[1]:g} pixels; each side "
+                f"must be at least {MIN_BOX_SIDE_PX:g} pixel (smaller boxes hold no object)"
+            )
         if box[0] < lo_x or box[1] < lo_y or box[2] > hi_x or box[3] > hi_y:
             raise UserError(
                 f"{name}: box is not inside the {width}x{height} image (pixel-edge coordinates: "

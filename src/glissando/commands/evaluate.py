@@ -97,6 +97,10 @@ def run(args) -> int:
 
     if args.batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.num_workers < 0:
+        raise UserError(
+            f"--num-workers must be >= 0 (0: load in this process), got {args.num_workers}"
+        )
     if args.occlusion_images < 1:
         raise UserError(f"--occlusion-images must be >= 1, got {args.occlusion_images}")
     if args.max_samples is not None and args.max_samples < 1:
