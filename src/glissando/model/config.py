@@ -39,6 +39,10 @@ ENCODER_TRANSFORM_LEVELS = (4, 5)
 #: Fields added after configs were first saved, with the value that a saved dict without the
 #: key meant (`GlissandoConfig.from_dict`): checkpoints and weights keep their architecture.
 ADDED_FIELDS = {"encoder_transform_levels": 4}
+#: Defaults that changed when a field of `ADDED_FIELDS` was added: a dict without that field was
+#: written before it, so its other missing keys take the defaults of then as well (one era per
+#: dict, never old defaults for some missing fields and new ones for others).
+FORMER_DEFAULTS = {"encoder_transform_levels": {"roi_box_size": None, "roi_sampling_ratio": 1}}
 
 
 def _tuple(value: Any) -> Any:
@@ -330,7 +334,9 @@ class GlissandoConfig:
     @classmethod
     def from_dict(cls, data: dict) -> GlissandoConfig:
         """Inverse of `to_dict`. Unknown keys raise `UserError` naming them; missing keys take
-        their defaults."""
+        their defaults: those of today, or for a dict without a field of `ADDED_FIELDS` (written
+        before it existed) that field's former value and the `FORMER_DEFAULTS` of then. A value
+        error about a field the dict does not set says so."""
         if not isinstance(data, dict):
             raise UserError(f"GlissandoConfig.from_dict expects a dict, got {type(data).__name__}")
         known = set(_field_names())
@@ -340,8 +346,22 @@ class GlissandoConfig:
                 f"unknown GlissandoConfig key(s) {unknown}; known keys: {sorted(known)}"
             )
         # A dict written before a field existed means the behaviour of then, not the new default.
-        data = {**{k: v for k, v in ADDED_FIELDS.items() if k not in data}, **data}
-        return cls(**{k: _tuple(v) for k, v in data.items()})
+        former: dict[str, Any] = {}
+        for field, value in ADDED_FIELDS.items():
+            if field not in data:
+                former.update({field: value, **FORMER_DEFAULTS.get(field, {})})
+        missing = sorted(known - set(data))
+        data = {**{k: v for k, v in former.items() if k not in data}, **data}
+        try:
+            return cls(**{k: _tuple(v) for k, v in data.items()})
+        except UserError as err:
+            unset = [name for name in missing if f"GlissandoConfig.{name} " in str(err)]
+            if not unset:
+                raise
+            raise UserError(
+                f"{err} ({', '.join(unset)}: not in the dict, so the default was used; a config "
+                "saved by Glissando sets every field)"
+            ) from err
 
     def to_json(self, indent: int | None = 2) -> str:
         return json.dumps(self.to_dict(), indent=indent)
