@@ -3,6 +3,8 @@ entries): each malformed value gets one message naming the field and what was ex
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from glissando.errors import UserError
@@ -34,3 +36,43 @@ def test_error_about_a_field_the_dict_does_not_set_says_so():
     with pytest.raises(UserError, match=r"roi_box_size must be None") as error:
         GlissandoConfig.from_dict(data)
     assert "not in the dict" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"rot_mat": None}, r"'rot_mat' must be a 3x3 rotation matrix, got None"),
+        ({"rot_mat": [[1, 0], [0, 1]]}, r"'rot_mat' must be a 3x3 rotation matrix"),
+        ({"trans_mat": "far"}, r"'trans_mat' must be 3 numbers"),
+        ({"img_size": [None, 5]}, r"'img_size' must be \[W, H\]"),
+        ({"img_size": [0, 5]}, r"'img_size' must be positive"),
+        ({"focal_length": "long"}, r"'focal_length' must be a number"),
+        ({"bbox": None}, r"'bbox' must be \[x0, y0, x1, y1\]"),
+        ({"category": None}, r"category None is not a Pix3D category"),
+        ("drop focal_length", r"missing field 'focal_length'"),
+        ("not an object", r"expected an object with img, mask, model"),
+    ],
+)
+def test_malformed_pix3d_entries_name_the_field(tmp_path, change, message):
+    """A malformed pix3d.json entry is a problem whose reason names the field and what it must
+    be, not a raw Python text ("KeyError: 'x'", "cannot reshape array of size 4")."""
+    import json
+
+    from glissando.data.fixtures import write_pix3d_fixture
+    from glissando.data.pix3d import index_pix3d
+
+    root = tmp_path / "pix3d"
+    write_pix3d_fixture(root)
+    entries = json.loads((root / "pix3d.json").read_text())
+    entry = dict(entries[0])
+    if change == "drop focal_length":
+        del entry["focal_length"]
+    elif change == "not an object":
+        entry = [entry["img"]]
+    else:
+        entry.update(change)
+    (root / "pix3d.json").write_text(json.dumps([entry]))
+    problems = index_pix3d(root, "all", check_files=False)["problems"]
+    assert [p["file"] for p in problems] == ["pix3d.json[0]"]
+    assert re.search(message, problems[0]["reason"]), problems[0]["reason"]
+    assert not re.search(r"(Key|Type|Index)Error|reshape", problems[0]["reason"])

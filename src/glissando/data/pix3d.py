@@ -113,6 +113,45 @@ def read_binary_mask(path: str | os.PathLike) -> np.ndarray:
     return array > 127
 
 
+#: The numeric fields of a pix3d.json entry that poses and crops are read from: shape, meaning.
+_NUMERIC_FIELDS = {
+    "rot_mat": ((3, 3), "a 3x3 rotation matrix"),
+    "trans_mat": ((3,), "3 numbers (the translation)"),
+    "img_size": ((2,), "[W, H] in pixels"),
+    "focal_length": ((), "a number (mm, 32 mm sensor width)"),
+    "bbox": ((4,), "[x0, y0, x1, y1] in pixels"),
+}
+
+
+def _check_entry(entry: Any) -> None:
+    """Raise ``ValueError`` naming the field of a pix3d.json entry that is missing or is not of
+    the expected kind (the message of an entry problem)."""
+    if not isinstance(entry, dict):
+        raise ValueError(f"expected an object with img, mask, model, ..., got {entry!r:.60}")
+    for key in ("img", "mask", "model", "category", *_NUMERIC_FIELDS):
+        if key not in entry:
+            raise ValueError(f"missing field '{key}'")
+    values = {}
+    for key, (shape, what) in _NUMERIC_FIELDS.items():
+        try:
+            values[key] = np.asarray(entry[key], dtype=np.float64)
+        except (TypeError, ValueError):
+            values[key] = None
+        value = values[key]
+        # Non-finite poses are reported as degenerate poses, named by their image (below).
+        if (
+            value is None
+            or value.shape != shape
+            or not (key in ("rot_mat", "trans_mat") or np.all(np.isfinite(value)))
+        ):
+            raise ValueError(f"'{key}' must be {what}, got {entry[key]!r:.60}")
+    if not (np.all(values["img_size"] >= 1) and values["focal_length"] > 0):
+        raise ValueError(
+            f"'img_size' must be positive and 'focal_length' > 0, got {entry['img_size']!r} "
+            f"and {entry['focal_length']!r}"
+        )
+
+
 def _load_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
@@ -150,6 +189,7 @@ def index_pix3d(
     instances, problems, dropped = [], [], Counter()
     for number, entry in enumerate(entries):
         try:
+            _check_entry(entry)
             for key in ("img", "mask", "model"):
                 if not isinstance(entry[key], str) or not entry[key]:
                     raise ValueError(f"'{key}' must be a file path, got {entry[key]!r}")
@@ -189,7 +229,9 @@ def index_pix3d(
             problems.append(
                 {
                     "file": f"pix3d.json[{number}]",
-                    "reason": f"malformed entry ({type(err).__name__}: {err})",
+                    "reason": f"malformed entry: {err}"
+                    if isinstance(err, ValueError)
+                    else f"malformed entry ({type(err).__name__}: {err})",
                 }
             )
             continue
