@@ -79,6 +79,29 @@ class StepCheckpoint(pl.Callback):
     def on_train_end(self, trainer, pl_module):
         self._save(trainer, pl_module)
 
+    def on_load_checkpoint(self, trainer, pl_module, checkpoint):
+        # After the module's own hook read its position in the epoch (glissando_resume) and
+        # before the training data are set up from it (--resume).
+        if not epoch_in_progress(checkpoint) and getattr(pl_module, "resume_position", None):
+            pl_module.resume_position = {**pl_module.resume_position, "batches": 0}
+            pl_module.epoch_batches = 0
+
+
+def epoch_in_progress(checkpoint: dict) -> bool:
+    """Whether Lightning resumes ``checkpoint`` inside an epoch (one was started and not yet
+    processed) rather than at the start of the next one.
+
+    A checkpoint written after the last epoch ended (``on_train_end``) holds the epoch counter
+    already advanced but the finished epoch's batch count; read together they said that the
+    next epoch's batches were all done, so that epoch ran no batch: a finished run resumed with a
+    larger ``trainer.max_epochs`` trained one epoch fewer than asked and reported the run
+    complete. At the start of an epoch no batch of it is done."""
+    try:
+        current = checkpoint["loops"]["fit_loop"]["epoch_progress"]["current"]
+        return current["started"] != current["processed"]
+    except (KeyError, TypeError):
+        return True  # not Lightning's layout: leave the position as it is
+
 
 def snapshot_path(dirpath: Path, step: int) -> Path:
     """The checkpoint that ``trainer.save_at_steps`` keeps of optimizer step ``step``."""
