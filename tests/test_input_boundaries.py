@@ -76,3 +76,24 @@ def test_malformed_pix3d_entries_name_the_field(tmp_path, change, message):
     assert [p["file"] for p in problems] == ["pix3d.json[0]"]
     assert re.search(message, problems[0]["reason"]), problems[0]["reason"]
     assert not re.search(r"(Key|Type|Index)Error|reshape", problems[0]["reason"])
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("pose_hidden", [float("nan")], r"pose_hidden must be of the kind of its default"),
+        ("decoder_transform", "abc", r"decoder_transform must be of the kind"),
+        ("sa_mlps", [[8, "wide"]] * 5, r"sa_mlps must be of the kind"),
+        ("num_points", 64.0, r"num_points must be of the kind"),
+        ("image_size", 2_000_000_000, r"image_size must be .* at most 4096 pixels"),
+        ("image_size", [32, None], r"image_size must be"),
+    ],
+)
+def test_config_dict_values_of_the_wrong_kind_name_the_field(field, value, message):
+    """A weights or checkpoint config whose field holds the wrong type, a NaN or an absurd crop
+    size is refused when the dict is read (a NaN width reached torch.empty: an internal error;
+    a 2e9-pixel crop side an allocation of exabytes)."""
+    data = GlissandoConfig.tiny().to_dict()
+    data[field] = value
+    with pytest.raises(UserError, match=message):
+        GlissandoConfig.from_dict(data)

@@ -345,6 +345,8 @@ class GlissandoConfig:
             raise UserError(
                 f"unknown GlissandoConfig key(s) {unknown}; known keys: {sorted(known)}"
             )
+        for name, value in data.items():
+            _check_dict_value(name, value)
         # A dict written before a field existed means the behaviour of then, not the new default.
         former: dict[str, Any] = {}
         for field, value in ADDED_FIELDS.items():
@@ -427,8 +429,53 @@ class GlissandoConfig:
         )
 
 
+#: Largest crop side a config dict may ask for (pixels): the crop is allocated per object
+#: before the network runs, and no weight's shape depends on it (the paper: 128).
+MAX_DICT_IMAGE_SIDE = 4096
+
+
+def _check_dict_value(name: str, value: Any) -> None:
+    """A value of a config dict read from a file (`GlissandoConfig.from_dict`) is of the kind of
+    the field's default (an integer, a finite number, a bool, a name, lists of them), or None
+    where the field allows it, before any of it is used; ``UserError`` naming the field."""
+    default = getattr(GlissandoConfig, name)
+
+    def same_kind(v: Any, d: Any) -> bool:
+        if isinstance(d, bool):
+            return isinstance(v, bool)
+        if isinstance(d, int):
+            return isinstance(v, int) and not isinstance(v, bool)
+        if isinstance(d, float):
+            return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if isinstance(d, str):
+            return isinstance(v, str)
+        if isinstance(d, tuple):
+            return isinstance(v, list | tuple) and all(same_kind(x, d[0]) for x in v)
+        return True
+
+    if name == "image_size":
+        sides = [value] if isinstance(value, int) and not isinstance(value, bool) else value
+        ok = same_kind(sides, (1,)) and all(0 < v <= MAX_DICT_IMAGE_SIDE for v in sides)
+        if not ok:
+            raise UserError(
+                f"GlissandoConfig.image_size must be an int or (H, W) ints of at most "
+                f"{MAX_DICT_IMAGE_SIDE} pixels, got {value!r:.80}"
+            )
+        return
+    if value is None and "None" in str(_FIELD_TYPES.get(name)):
+        return
+    if not same_kind(value, default):
+        raise UserError(
+            f"GlissandoConfig.{name} must be of the kind of its default {_to_plain(default)!r} "
+            f"(same types, finite numbers), got {value!r:.80}"
+        )
+
+
 def _field_names() -> list[str]:
     return [f.name for f in dataclasses.fields(GlissandoConfig)]
+
+
+_FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(GlissandoConfig)}
 
 
 def _to_plain(value: Any) -> Any:
