@@ -194,6 +194,32 @@ def run_prediction(
     )
 
 
+def _name_unreadable_uploads(component, gr) -> None:
+    """Make an image component's unreadable uploads a message naming the file: Gradio's own
+    preprocessing (it opens the upload's header) fails with a generic "error" otherwise. (The
+    instance's method is wrapped: a subclass of a Gradio component writes a ``.pyi`` file.)"""
+    plain = component.preprocess
+
+    def preprocess(payload):
+        try:
+            return plain(payload)
+        except gr.Error:
+            raise
+        except Exception as err:  # noqa: BLE001 - any upload Pillow cannot open
+            from PIL import Image
+
+            shown = getattr(payload, "orig_name", None) or getattr(payload, "path", None)
+            name = Path(str(shown or "the upload")).name
+            reason = (
+                f"a decompression bomb ({err})"
+                if isinstance(err, Image.DecompressionBombError)
+                else "not an image file, or a format Pillow cannot read"
+            )
+            raise gr.Error(f"{name}: cannot read image: {reason}", print_exception=False) from None
+
+    component.preprocess = preprocess
+
+
 def _import_gradio():
     try:
         import gradio
@@ -286,6 +312,7 @@ def build_app(
                     height=380,
                     elem_id="image-input",
                 )
+                _name_unreadable_uploads(image, gr)
                 with gr.Row():
                     fx = gr.Number(label="fx (px)", elem_id="fx")
                     fy = gr.Number(label="fy (px)", elem_id="fy")
