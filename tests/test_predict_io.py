@@ -157,6 +157,8 @@ def test_read_detections_boxes_rle_and_mask_files(tmp_path):
         ({"bbox": [70, 10, 30, 10]}, "not inside"),
         ({"bbox": [10, 10, 0, 10]}, "positive area"),
         ({"bbox": "oops"}, r"\[x, y, w, h\]"),
+        ({"bbox": [True, 10, 30, 10]}, r"'bbox' must be \[x, y, w, h\], four numbers"),
+        ({"bbox": [1, 1, 5, 5, 9]}, r"four numbers"),
         ({"segmentation": [[1, 2, 3, 4, 5, 6]]}, "polygons"),
         ({"segmentation": {"size": [10, 10], "counts": [100]}}, "does not match the image size"),
         ({"segmentation": {"size": [60, 80], "counts": [4800]}}, "empty"),

@@ -276,3 +276,24 @@ def test_files_that_are_not_checkpoints_say_what_they_are(tmp_path, content, mes
     with pytest.raises(UserError, match=rf"thing\.ckpt: .*{message}") as error:
         load_training_checkpoint(path)
     assert "pickled objects" not in str(error.value) and "refused" not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"version": True}, r"unsupported weights version True"),
+        ({"model": {"num_points": 10**30}}, r"asks for a network that cannot exist"),
+        ({"model": {"unet_base_channels": 2_000_000_000}}, r"asks for a network that cannot"),
+    ],
+)
+def test_weights_configs_found_by_the_fuzz_sweep(tmp_path, change, message):
+    """Values of tools/cli_fuzz.py's field sweep that were accepted (version True == 1) or ended
+    in an internal error (sizes past any tensor, even on the meta device)."""
+    save_pretrained(_random_model(), tmp_path / "w", CATEGORIES)
+    path = tmp_path / "w" / "config.json"
+    meta = json.loads(path.read_text())
+    for key, value in change.items():
+        meta[key] = {**meta[key], **value} if isinstance(value, dict) else value
+    path.write_text(json.dumps(meta))
+    with pytest.raises(UserError, match=message):
+        load_pretrained(tmp_path / "w")

@@ -325,10 +325,10 @@ def read_detections(path: str | Path, image_hw: tuple[int, int]) -> list[Detecti
             box = mask_box(mask)
         elif "bbox" in entry:
             bbox = entry["bbox"]
-            try:
-                x, y, w, h = (float(v) for v in bbox)
-            except (TypeError, ValueError) as err:
-                raise UserError(f"{name}: 'bbox' must be [x, y, w, h], got {bbox!r}") from err
+            numbers = isinstance(bbox, list) and len(bbox) == 4
+            if not (numbers and all(_is_number(v) for v in bbox)):
+                raise UserError(f"{name}: 'bbox' must be [x, y, w, h], four numbers, got {bbox!r}")
+            x, y, w, h = (float(v) for v in bbox)
             box = np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5])
             try:
                 box = check_boxes(box, image_hw)[0]
@@ -345,11 +345,7 @@ def read_detections(path: str | Path, image_hw: tuple[int, int]) -> list[Detecti
         if category is not None and not isinstance(category, str):
             raise UserError(f"{name}: 'category' must be a name, got {category!r}")
         score = entry.get("score")
-        if score is not None and (
-            isinstance(score, bool)
-            or not isinstance(score, int | float)
-            or not math.isfinite(score)
-        ):
+        if score is not None and not (_is_number(score) and math.isfinite(score)):
             raise UserError(f"{name}: 'score' must be a finite number, got {score!r}")
         detections.append(
             Detection(
@@ -361,6 +357,11 @@ def read_detections(path: str | Path, image_hw: tuple[int, int]) -> list[Detecti
             )
         )
     return detections
+
+
+def _is_number(value) -> bool:
+    """A JSON number (an int or a float, not a bool)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 #: The label value of the background in NOCS ``_mask.png`` files (instance ids are 1..254).

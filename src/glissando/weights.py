@@ -153,7 +153,8 @@ def read_weights_config(path: str | Path) -> tuple[Any, dict]:
             f"found {found!r}); export a training checkpoint with "
             f"`glissando export CHECKPOINT --format safetensors --out DIR`"
         )
-    if meta.get("version") != WEIGHTS_VERSION:
+    version = meta.get("version")
+    if isinstance(version, bool) or version != WEIGHTS_VERSION:
         raise UserError(
             f"{path}: unsupported weights version {meta.get('version')!r} "
             f"(this Glissando reads version {WEIGHTS_VERSION})"
@@ -249,8 +250,14 @@ def _build_model(config, state: dict, source: Path):
 
     from glissando.model import GlissandoNet
 
-    with torch.device("meta"):
-        expected = GlissandoNet(config).state_dict()
+    try:
+        with torch.device("meta"):
+            expected = GlissandoNet(config).state_dict()
+    except (RuntimeError, OverflowError, ValueError, TypeError) as err:  # sizes past any tensor
+        raise UserError(
+            f"{source}: the model config asks for a network that cannot exist "
+            f"({type(err).__name__}: {str(err)[:200]}); the file's config is corrupt"
+        ) from err
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise UserError(f"{source}: the weights are not a mapping of names to tensors")
     missing = sorted(set(expected) - set(state))
