@@ -150,7 +150,14 @@ def main() -> int:
     try:
         wait_ready(url, server, deadline)
         memory["ready"] = rss_mb(server.pid)
-        client = Client(url, verbose=False, download_files=str(work / "downloads"))
+        # A request waits behind up to concurrency - 1 others (one model run at a time): the
+        # client's read timeout is the run's deadline, not httpx's few seconds.
+        client = Client(
+            url,
+            verbose=False,
+            download_files=str(work / "downloads"),
+            httpx_kwargs={"timeout": args.deadline},
+        )
         fx, fy, cx, cy = _intrinsics()
 
         def one(k: int) -> None:

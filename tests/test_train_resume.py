@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from _synth_fixture import tiny_data_root, tiny_overrides
+from glissando.errors import UserError
 from glissando.train import fit, load_config
 from glissando.train.callbacks import read_metrics_csv
 
@@ -25,6 +26,10 @@ def test_finished_run_resumed_with_more_epochs_trains_every_epoch_asked(tiny_dat
     first = fit({**config, "trainer": {**config["trainer"], "max_epochs": 1}}, run)
     per_epoch = first["global_step"]
     assert per_epoch > 0
+    # Another architecture is refused before any work (it failed inside Lightning's loading).
+    changed = load_config(run / "config.yaml", ["model.latent_dim=32", "trainer.max_epochs=3"])
+    with pytest.raises(UserError, match=r"another architecture .*model\.latent_dim: 16 -> 32"):
+        fit(changed, run, resume=True)
     resumed = fit(load_config(run / "config.yaml", ["trainer.max_epochs=3"]), run, resume=True)
     assert resumed["resumed_from_step"] == per_epoch
     assert resumed["global_step"] == 3 * per_epoch, resumed

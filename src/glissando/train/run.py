@@ -57,10 +57,12 @@ def _is_global_rank_zero() -> bool:
     return True
 
 
-def resumable_step(checkpoint: Path) -> int:
+def resumable_step(checkpoint: Path, model_config=None) -> int:
     """The global step of a ``last.ckpt`` to resume from, after checking that the file is a whole
     Glissando training checkpoint (a truncated, empty or foreign file is a `UserError` naming it,
-    before any work, instead of an error deep inside Lightning)."""
+    before any work, instead of an error deep inside Lightning) and, given the resolved
+    ``model_config``, that it holds a network of that architecture (``--set model.*`` of another
+    one would fail in Lightning's state-dict loading, or first allocate the new network)."""
     from glissando.weights import model_from_training_checkpoint, read_torch_checkpoint
 
     state = read_torch_checkpoint(checkpoint)
@@ -71,7 +73,17 @@ def resumable_step(checkpoint: Path) -> int:
             "delete it to start over, or resume from another run"
         )
     # The weights and model config are whole and consistent (the file is read once here).
-    model_from_training_checkpoint(state, checkpoint)
+    model, _ = model_from_training_checkpoint(state, checkpoint)
+    if model_config is not None and model.config != model_config:
+        saved, asked = model.config.to_dict(), model_config.to_dict()
+        changed = [
+            f"model.{k}: {saved[k]!r} -> {asked[k]!r}" for k in saved if saved[k] != asked[k]
+        ]
+        raise UserError(
+            f"--resume: {checkpoint} holds a network of another architecture than the config "
+            f"asks for ({'; '.join(changed)[:300]}); a resumed run keeps its architecture: "
+            "leave the model settings as they were, or start a new run"
+        )
     return step
 
 
@@ -94,7 +106,7 @@ def fit(
         if not last.is_file():
             raise UserError(f"--resume: no checkpoint {last} to resume from")
         ckpt_path = str(last)
-        resume_step = resumable_step(last)
+        resume_step = resumable_step(last, model_config_from(config["model"]))
     validate_config(config, "config")
     if _is_global_rank_zero():
         save_config(config, run_dir / "config.yaml")
