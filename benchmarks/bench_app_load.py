@@ -178,13 +178,18 @@ def main() -> int:
                 if len(latencies) == args.warmup:
                     memory["after warm-up"] = rss_mb(server.pid)
 
-        with ThreadPoolExecutor(max_workers=args.concurrency) as pool:
-            futures = [pool.submit(one, k) for k in range(args.requests)]
+        pool = ThreadPoolExecutor(max_workers=args.concurrency)
+        futures = [pool.submit(one, k) for k in range(args.requests)]
+        try:
             for future in as_completed(futures, timeout=max(1.0, deadline - time.monotonic())):
                 error = future.exception()
                 if error is not None:
                     with lock:
                         failed.append(f"{type(error).__name__}: {error}")
+        except TimeoutError:
+            unanswered = sum(1 for f in futures if not f.done())
+            failed.append(f"deadline of {args.deadline:g} s: {unanswered} requests unanswered")
+        pool.shutdown(wait=False, cancel_futures=True)
         memory["end"] = rss_mb(server.pid)
     finally:
         server.terminate()
