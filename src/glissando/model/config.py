@@ -45,6 +45,10 @@ ENCODER_TRANSFORM_LEVELS = (4, 5)
 #: Fields added after configs were first saved, with the value that a saved dict without the
 #: key meant (`GlissandoConfig.from_dict`): checkpoints and weights keep their architecture.
 ADDED_FIELDS = {"encoder_transform_levels": 4}
+#: Defaults that changed when a field of `ADDED_FIELDS` was added: a dict without that field was
+#: written before it, so its other missing keys take the defaults of then as well (one era per
+#: dict, never old defaults for some missing fields and new ones for others).
+FORMER_DEFAULTS = {"encoder_transform_levels": {"roi_box_size": None, "roi_sampling_ratio": 1}}
 
 
 def _tuple(value: Any) -> Any:
@@ -386,7 +390,9 @@ class GlissandoConfig:
     @classmethod
     def from_dict(cls, data: dict) -> GlissandoConfig:
         """Inverse of `to_dict`. Unknown keys raise `UserError` naming them; missing keys take
-        their defaults."""
+        their defaults: those of today, or for a dict without a field of `ADDED_FIELDS` (written
+        before it existed) that field's former value and the `FORMER_DEFAULTS` of then. A value
+        error about a field the dict does not set says so."""
         if not isinstance(data, dict):
             raise UserError(f"GlissandoConfig.from_dict expects a dict, got {type(data).__name__}")
         known = set(_field_names())
@@ -395,9 +401,25 @@ class GlissandoConfig:
             raise UserError(
                 f"unknown GlissandoConfig key(s) {unknown}; known keys: {sorted(known)}"
             )
+        for name, value in data.items():
+            _check_dict_value(name, value)
         # A dict written before a field existed means the behaviour of then, not the new default.
-        data = {**{k: v for k, v in ADDED_FIELDS.items() if k not in data}, **data}
-        return cls(**{k: _tuple(v) for k, v in data.items()})
+        former: dict[str, Any] = {}
+        for field, value in ADDED_FIELDS.items():
+            if field not in data:
+                former.update({field: value, **FORMER_DEFAULTS.get(field, {})})
+        missing = sorted(known - set(data))
+        data = {**{k: v for k, v in former.items() if k not in data}, **data}
+        try:
+            return cls(**{k: _tuple(v) for k, v in data.items()})
+        except UserError as err:
+            unset = [name for name in missing if f"GlissandoConfig.{name} " in str(err)]
+            if not unset:
+                raise
+            raise UserError(
+                f"{err} ({', '.join(unset)}: not in the dict, so the default was used; a config "
+                "saved by Glissando sets every field)"
+            ) from err
 
     def to_json(self, indent: int | None = 2) -> str:
         return json.dumps(self.to_dict(), indent=indent)
@@ -463,8 +485,53 @@ class GlissandoConfig:
         )
 
 
+#: Largest crop side a config dict may ask for (pixels): the crop is allocated per object
+#: before the network runs, and no weight's shape depends on it (the paper: 128).
+MAX_DICT_IMAGE_SIDE = 4096
+
+
+def _check_dict_value(name: str, value: Any) -> None:
+    """A value of a config dict read from a file (`GlissandoConfig.from_dict`) is of the kind of
+    the field's default (an integer, a finite number, a bool, a name, lists of them), or None
+    where the field allows it, before any of it is used; ``UserError`` naming the field."""
+    default = getattr(GlissandoConfig, name)
+
+    def same_kind(v: Any, d: Any) -> bool:
+        if isinstance(d, bool):
+            return isinstance(v, bool)
+        if isinstance(d, int):
+            return isinstance(v, int) and not isinstance(v, bool)
+        if isinstance(d, float):
+            return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if isinstance(d, str):
+            return isinstance(v, str)
+        if isinstance(d, tuple):
+            return isinstance(v, list | tuple) and all(same_kind(x, d[0]) for x in v)
+        return True
+
+    if name == "image_size":
+        sides = [value] if isinstance(value, int) and not isinstance(value, bool) else value
+        ok = same_kind(sides, (1,)) and all(0 < v <= MAX_DICT_IMAGE_SIDE for v in sides)
+        if not ok:
+            raise UserError(
+                f"GlissandoConfig.image_size must be an int or (H, W) ints of at most "
+                f"{MAX_DICT_IMAGE_SIDE} pixels, got {value!r:.80}"
+            )
+        return
+    if value is None and "None" in str(_FIELD_TYPES.get(name)):
+        return
+    if not same_kind(value, default):
+        raise UserError(
+            f"GlissandoConfig.{name} must be of the kind of its default {_to_plain(default)!r} "
+            f"(same types, finite numbers), got {value!r:.80}"
+        )
+
+
 def _field_names() -> list[str]:
     return [f.name for f in dataclasses.fields(GlissandoConfig)]
+
+
+_FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(GlissandoConfig)}
 
 
 def _to_plain(value: Any) -> Any:
