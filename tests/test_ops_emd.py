@@ -12,6 +12,9 @@ from glissando.ops import auction_assignment, emd, emd_assignment, emd_naive, ma
 from glissando.ops.emd import auction_cpu_path
 
 emd_module = importlib.import_module("glissando.ops.emd")  # the package attribute is the function
+numba_module = importlib.import_module("glissando.ops.emd.numba_auction")
+numpy_module = importlib.import_module("glissando.ops.emd.numpy_auction")
+torch_module = importlib.import_module("glissando.ops.emd.torch_auction")
 # "torch": the vectorised torch auction that GPU tensors run, on CPU tensors.
 CPU_PATHS = ("numba", "numpy", "torch")
 
@@ -194,7 +197,8 @@ def test_auction_failed_certificate_falls_back_to_guaranteed_phase(
     # An intermediate target eps far too large for the certificate: the auction must then scale
     # again on full rows (candidate lists) or run its full-row phase at the guaranteed eps
     # (full rows throughout), and still meet the bound.
-    monkeypatch.setattr(emd_module, "_TARGET_FACTOR", 60.0)
+    monkeypatch.setattr(numpy_module, "_TARGET_FACTOR", 60.0)
+    monkeypatch.setattr(numba_module, "_TARGET_FACTOR", 60.0)
     for shape_like in (False, True):
         x, y = _pair(9, 2, 300, torch.float32, shape_like=shape_like)
         perm = auction_assignment(
@@ -204,14 +208,12 @@ def test_auction_failed_certificate_falls_back_to_guaranteed_phase(
         assert bool((_relative_error_of(perm, x, y) < 0.01).all())
 
 
-@pytest.mark.parametrize("candidates", [0, 16])
-@pytest.mark.parametrize("sequential_tail", [0, 64])
-def test_torch_auction_path_within_tolerance(candidates, sequential_tail):
-    # The torch implementation (used for GPU tensors) run on CPU tensors.
-    from glissando.ops.emd import _auction
-
+@pytest.mark.parametrize("tail_fraction", [0.0, 0.1, 0.5])
+def test_torch_auction_path_within_tolerance(tail_fraction):
+    # The device auction on CPU tensors, intermediate phases run to their end (0) or stopped
+    # early at different tails: the bound holds either way.
     x, y = _pair(13, 2, 200, torch.float32, shape_like=True)
-    perm = _auction(_cost(x, y), 0.01, 5.0, 0.0, sequential_tail, 1_000_000, candidates)
+    perm = auction_assignment(_cost(x, y), cpu_path="torch", phase_tail_fraction=tail_fraction)
     assert _is_permutation(perm)
     relative_error = _relative_error_of(perm, x, y)
     assert bool((relative_error > -1e-9).all()) and bool((relative_error < 0.01).all())
@@ -247,7 +249,24 @@ def _clouds(kind: str, seed: int, batch: int, n: int):
         return x, x[:, torch.randperm(n, generator=g)]
     if kind == "coincident":  # all of x at one point: every assignment is optimal
         return torch.full((batch, n, 3), 0.25), torch.rand(batch, n, 3, generator=g)
+    if kind == "price_war":
+        return price_war_clouds(batch, n, seed)
     raise ValueError(kind)
+
+
+def price_war_clouds(batch: int, n: int, seed: int):
+    """An untrained network's output against its target: a random two-layer ReLU map of
+    Gaussian samples (a smooth, lopsided blob) with half the spread of a uniform cube of
+    side 1 centred at 0 (the device auction's price-war case, docs/ops.md)."""
+    g = torch.Generator().manual_seed(seed)
+    y = torch.rand(batch, n, 3, generator=g) - 0.5
+    z = torch.randn(batch, n, 3, generator=g)
+    w1 = torch.randn(batch, 3, 64, generator=g) / 3**0.5
+    w2 = torch.randn(batch, 64, 3, generator=g) / 8
+    x = torch.relu(z @ w1) @ w2
+    x = x - x.mean(dim=1, keepdim=True)
+    x = x * (0.5 * y.std(dim=1, keepdim=True).mean() / x.std(dim=1, keepdim=True))
+    return x, y
 
 
 _KINDS = ("cube", "shape", "duplicates", "self", "coincident")
@@ -317,8 +336,8 @@ def test_numba_auction_gradient_flows_through_matched_pairs():
 def test_numba_best_two_matches_numpy():
     # The lane-interleaved scan against a plain sort, on rows shorter than, equal to and longer
     # than the vectorised block, with ties.
-    best_two = emd_module._nb_best_two
-    lanes = emd_module._LANES
+    best_two = numba_module._nb_best_two
+    lanes = numba_module._LANES
     rng = np.random.default_rng(0)
     scratch = (np.empty(lanes), np.empty(lanes), np.empty(lanes, np.int64))
     for n in (1, 2, 17, 4 * lanes - 1, 4 * lanes, 4 * lanes + 5, 513):
@@ -349,7 +368,7 @@ def test_all_zero_costs_terminate_on_every_cpu_path():
 
 
 def test_numpy_fallback_when_numba_is_missing(monkeypatch):
-    monkeypatch.setattr(emd_module, "numba", None)
+    monkeypatch.setattr(numba_module, "numba", None)
     assert auction_cpu_path() == "numpy"
     x, y = _pair(11, 2, 200, torch.float32, shape_like=True)
     perm, exact, approx = _exact_and_auction(x, y)
@@ -404,12 +423,11 @@ def test_torch_auction_meets_other_tolerances(rel_tol):
 
 
 def test_torch_auction_runs_no_cpu_only_shortcut(monkeypatch):
-    # The device path on CPU must be the device code: the Gauss-Seidel tail (a CPU-only
-    # shortcut of the torch path) and the CPU solvers must not run.
+    # The device path on CPU must be the device code: none of the CPU solvers may run.
     def forbidden(*args, **kwargs):
         raise AssertionError("a CPU-only solver ran on the device path")
 
-    for name in ("_gauss_seidel_bids", "_auction_cpu", "_auction_numba", "_auction_numba_points"):
+    for name in ("_auction_cpu", "_auction_numba", "_auction_numba_points", "_exact_assignment"):
         monkeypatch.setattr(emd_module, name, forbidden)
     x, y = _pair(3, 2, 300, torch.float32, shape_like=True)
     perm = emd_assignment(x, y, cpu_path="torch")
@@ -436,3 +454,156 @@ def test_emd_cpu_path_argument_is_checked():
     x, y = _pair(0, 1, 8, torch.float32)
     with pytest.raises(ValueError, match=r"cpu_path must be one of \('numba', 'numpy', 'torch'\)"):
         emd(x, y, cpu_path="cuda")
+
+
+# ---------------------------------------------------------------- every path against exact EMD
+
+
+@pytest.mark.parametrize("cpu_path", CPU_PATHS)
+@pytest.mark.parametrize(
+    "n,kind",
+    [(1, "cube"), (3, "duplicates"), (40, "price_war"), (300, "duplicates"), (300, "price_war")]
+    + [(700, k) for k in ("cube", "shape", "price_war")],
+)
+def test_every_path_value_and_gradient_against_exact(cpu_path, n, kind):
+    # Value: never below the optimum, at most rel_tol above it. Gradient: the matched pairs'
+    # unit vectors / N (the assignment is piecewise constant), which equals the exact loss's
+    # gradient wherever both solvers find the same matching.
+    x, y = _clouds(kind, 7 * n + 1, 2, n)
+    x = x.double().requires_grad_()
+    value = emd(x, y.double(), cpu_path=cpu_path)
+    exact = emd(x.detach(), y.double(), method="exact")
+    assert bool((value >= exact - 1e-9).all())
+    assert bool((value <= exact * 1.01 + 1e-6).all()), (value - exact) / exact
+    (grad,) = torch.autograd.grad((value * torch.tensor([1.0, 3.0])).sum(), x)
+    perm = emd_assignment(x.detach(), y.double(), cpu_path=cpu_path)
+    assert _is_permutation(perm)
+    diff = x.detach() - torch.gather(y.double(), 1, perm[..., None].expand(-1, -1, 3))
+    unit = diff / torch.sqrt((diff**2).sum(-1, keepdim=True) + 1e-12) / n
+    torch.testing.assert_close(grad, unit * torch.tensor([1.0, 3.0])[:, None, None])
+
+
+@pytest.mark.slow
+def test_price_war_case_at_2048_points_every_path():
+    # The issue's case (B=2 there; B=1 here to bound the exact solver's time): the device
+    # auction needed 7,162 rounds before the tail stops and certificate checks; now at most 300.
+    x, y = price_war_clouds(1, 2048, 0)
+    exact = emd(x.double(), y.double(), method="exact")
+    for cpu_path in CPU_PATHS:
+        stats = {}
+        perm = auction_assignment(_cost(x, y), cpu_path=cpu_path, stats=stats)
+        assert _is_permutation(perm)
+        approx = matched_distance(x.double(), y.double(), perm)
+        assert bool((approx >= exact - 1e-9).all()) and bool((approx <= exact * 1.01).all())
+        if cpu_path == "torch":
+            assert 0 < stats["rounds"] <= 300, stats
+
+
+def test_device_auction_price_war_rounds_are_bounded():
+    # A smaller price war (B=2, N=1024): without the tail stops of intermediate phases the
+    # same schedule needs ~3x the rounds; the counts are the device auction's own.
+    x, y = price_war_clouds(2, 1024, 1)
+    stats = {}
+    perm = auction_assignment(_cost(x, y), cpu_path="torch", stats=stats)
+    unstopped = {}
+    auction_assignment(_cost(x, y), cpu_path="torch", phase_tail_fraction=0.0, stats=unstopped)
+    assert _is_permutation(perm)
+    assert stats["rounds"] < unstopped["rounds"], (stats, unstopped)
+    assert stats["syncs"] <= stats["rounds"] + 4 * stats["phases"] + 2 * stats["checks"] + 2
+
+
+def _naive_jacobi_round(price, assign, owner, rows, bidders, eps, n):
+    """Reference twin of torch_auction._bid_round in plain Python: each bidder's cheapest and
+    second cheapest reduced cost over its full row, the highest bid per object wins (ties: the
+    later bidder), previous owners evicted."""
+    price, assign, owner = price.clone(), assign.clone(), owner.clone()
+    bids = {}
+    for slot, person in enumerate(bidders.tolist()):
+        if person < 0:
+            continue
+        b = person // n
+        reduced = [float(rows[person, j]) + float(price[b * n + j]) for j in range(n)]
+        order = sorted(range(n), key=lambda j: (reduced[j], j))
+        key = b * n + order[0]
+        bid = float(price[key]) + (reduced[order[1]] - reduced[order[0]]) + float(eps[b])
+        if key not in bids or bid >= bids[key][0]:
+            bids[key] = (bid, slot, person)
+    for key, (bid, _slot, person) in bids.items():
+        previous = int(owner[key])
+        if previous >= 0:
+            assign[previous] = -1
+        owner[key] = person
+        assign[person] = key
+        price[key] = bid
+    return price, assign, owner
+
+
+def test_device_bid_round_matches_naive_round():
+    g = torch.Generator().manual_seed(0)
+    batch, n = 2, 9
+    rows = torch.rand(batch * n, n, generator=g)
+    eps = torch.tensor([0.01, 0.05])
+    state = torch_module._State(batch, n, torch.device("cpu"))
+    state.price.copy_(torch.rand(batch * n, generator=g) * 0.3)
+    # Persons 0-3 of cloud 0 and 0-2 of cloud 1 own objects 5-8 / 6-8; the rest bid.
+    for person, key in [(0, 5), (1, 6), (2, 7), (3, 8), (9, 15), (10, 16), (11, 17)]:
+        state.assign[person], state.owner[key] = key, person
+    unassigned = (state.assign[: batch * n] < 0).nonzero().squeeze(1)
+    slots = torch.cat([unassigned, torch.tensor([-1, -1])])  # with two empty slots
+    owner = torch.where(state.owner[: batch * n] == batch * n, -1, state.owner[: batch * n])
+    expected = _naive_jacobi_round(
+        state.price.clone(), state.assign[: batch * n].clone(), owner, rows, slots, eps, n
+    )
+    after = torch_module._bid_round(state, rows, slots, eps)
+    torch.testing.assert_close(state.price, expected[0])
+    assert torch.equal(state.assign[: batch * n], expected[1])
+    owner_after = torch.where(state.owner[: batch * n] == batch * n, -1, state.owner[: batch * n])
+    assert torch.equal(owner_after, expected[2])
+    # The returned slots are again exactly the unassigned persons (evicted ones took the
+    # winners' slots).
+    now_unassigned = set((state.assign[: batch * n] < 0).nonzero().squeeze(1).tolist())
+    assert set(after[after >= 0].tolist()) == now_unassigned
+    assert int(state.owner[batch * n]) == batch * n and int(state.assign[batch * n]) == -1
+
+
+def test_device_completion_is_a_permutation_keeping_the_assignment():
+    g = torch.Generator().manual_seed(2)
+    batch, n = 3, 12
+    rows = torch.rand(batch * n, n, generator=g)
+    state = torch_module._State(batch, n, torch.device("cpu"))
+    kept = {}
+    for b in range(batch):
+        persons = torch.randperm(n, generator=g)[: n - 2 - b]
+        objects = torch.randperm(n, generator=g)[: n - 2 - b]
+        for i, j in zip(persons.tolist(), objects.tolist()):
+            state.assign[b * n + i], state.owner[b * n + j] = b * n + j, b * n + i
+            kept[b * n + i] = b * n + j
+    left = (state.assign[: batch * n] < 0).nonzero().squeeze(1)
+    active = torch.ones(batch * n, dtype=torch.bool)
+    completed = torch_module._complete(state, rows, left, active)
+    perm = (completed - state.base).view(batch, n)
+    assert _is_permutation(perm)
+    assert all(int(completed[i]) == j for i, j in kept.items())
+
+
+def test_certificate_bounds_are_lower_bounds_of_the_optimum():
+    from glissando.ops.emd.certificate import dual_bound, row_best, tightened_dual
+
+    x, y = _pair(8, 3, 60, torch.float64)
+    cost = torch.cdist(x, y)
+    perm = emd_assignment(x, y, method="exact")
+    optimum = cost.gather(2, perm[..., None])[..., 0].sum(dim=1)
+    g = torch.Generator().manual_seed(1)
+    for scale in (0.0, 0.1, 1.0):
+        price = scale * torch.rand(3, 60, generator=g, dtype=torch.float64)
+        best, dual = dual_bound(cost, price)
+        rows_only = best.sum(dim=1) - price.sum(dim=1)
+        torch.testing.assert_close(best, (cost + price[:, None, :]).amin(dim=2))
+        assert bool((dual >= rows_only - 1e-12).all())
+        assert bool((dual <= optimum + 1e-9).all())
+        torch.testing.assert_close(tightened_dual(cost, row_best(cost, price)), dual)
+
+
+def test_phase_tail_fraction_is_checked():
+    with pytest.raises(ValueError, match=r"phase_tail_fraction must be in \[0, 1\), got 1.5"):
+        auction_assignment(torch.zeros(1, 4, 4), cpu_path="torch", phase_tail_fraction=1.5)
