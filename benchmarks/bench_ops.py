@@ -22,6 +22,13 @@ How things are measured (and why):
   without numba; ``cuda, torch``); exact runs scipy on a thread pool. The first auction call of
   the process (numba's cache load, or its compilation on a fresh machine) is reported on its
   own row and is not part of the timed repeats.
+- EMD solvers (``--only emd-solvers``): one call each of the compiled auction, exact and the
+  device (torch) auction on the price-war case (``price_war_clouds``) and a trained-like case
+  (``shape_like``), B=2, N=512/1024/2048; the device auction's row gives its bidding rounds and
+  host synchronisations (``auction_assignment(stats=...)``).
+- Sinkhorn (``--only sinkhorn``): geomloss's divergence with the module defaults against exact
+  EMD (relative value error, cosine between its gradient and the exact assignment's) at B=4, and
+  its forward + backward time and peak memory (measured as for Chamfer) at B=32, N=2048.
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from glissando.ops import (  # noqa: E402
+    auction_assignment,
     ball_query,
     ball_query_torch,
     chamfer_distance,
@@ -48,6 +56,7 @@ from glissando.ops import (  # noqa: E402
     farthest_point_sample,
     farthest_point_sample_torch,
     matched_distance,
+    sinkhorn_divergence,
 )
 from glissando.ops.emd import auction_cpu_path  # noqa: E402
 
@@ -91,6 +100,29 @@ def shape_like(batch: int, n: int, seed: int, device: torch.device):
     x = sphere()
     y = sphere() + 0.005 * torch.randn(batch, n, 3, generator=g)
     return x.to(device), y.to(device)
+
+
+def price_war_clouds(batch: int, n: int, seed: int):
+    """An untrained network's output against its target: a random two-layer ReLU map of
+    Gaussian samples (a smooth, lopsided blob) with half the spread of a uniform cube of side 1
+    centred at 0. The device auction's price-war case (docs/ops.md, "Device auction")."""
+    g = torch.Generator().manual_seed(seed)
+    y = torch.rand(batch, n, 3, generator=g) - 0.5
+    z = torch.randn(batch, n, 3, generator=g)
+    w1 = torch.randn(batch, 3, 64, generator=g) / 3**0.5
+    w2 = torch.randn(batch, 64, 3, generator=g) / 8
+    x = torch.relu(z @ w1) @ w2
+    x = x - x.mean(dim=1, keepdim=True)
+    x = x * (0.5 * y.std(dim=1, keepdim=True).mean() / x.std(dim=1, keepdim=True))
+    return x, y
+
+
+def emd_case(kind: str, batch: int, n: int, device: torch.device):
+    """The EMD solver benchmark's clouds: ``price_war`` or ``trained`` (``shape_like``)."""
+    if kind == "price_war":
+        x, y = price_war_clouds(batch, n, 0)
+        return x.to(device), y.to(device)
+    return shape_like(batch, n, 3, device)
 
 
 # ---------------------------------------------------------------- Chamfer
@@ -278,6 +310,125 @@ def bench_emd(device: torch.device, quick: bool) -> None:
             )
 
 
+def bench_emd_solvers(device: torch.device, quick: bool) -> None:
+    """The device (torch) auction next to the compiled one and exact, B=2: rounds, host
+    synchronisations and time per call (one call each: the price war takes seconds)."""
+    sizes = (512, 1024) if quick else (512, 1024, 2048)
+    for kind in ("price_war", "trained"):
+        for n in sizes:
+            x, y = emd_case(kind, 2, n, device)
+            xc, yc = x.cpu().double(), y.cpu().double()
+            t0 = time.perf_counter()
+            exact = matched_distance(xc, yc, emd_assignment(xc, yc, method="exact"))
+            t_exact = time.perf_counter() - t0
+            parts = [f"exact {t_exact:.2f} s"]
+            if device.type == "cpu":
+                t0 = time.perf_counter()
+                perm = emd_assignment(x, y, cpu_path="numba")
+                t_numba = time.perf_counter() - t0
+                rel = ((matched_distance(xc, yc, perm) - exact) / exact).max().item()
+                parts.insert(0, f"numba {t_numba:.2f} s (rel {rel:.1e})")
+            centroid = y.mean(dim=1, keepdim=True)
+            cost = torch.cdist(
+                x - centroid, y - centroid, compute_mode="donot_use_mm_for_euclid_dist"
+            )
+            stats: dict = {}
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            perm = auction_assignment(cost, cpu_path="torch", stats=stats)
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            t_torch = time.perf_counter() - t0
+            rel = ((matched_distance(xc, yc, perm.cpu()) - exact) / exact).max().item()
+            target = kind == "price_war" and n == 2048
+            ok = rel < 1e-2 and (not target or (t_torch <= 5.0 and stats["rounds"] <= 300))
+            row(
+                f"EMD device auction N={n} B=2 {kind}",
+                f"{t_torch:.2f} s, {stats['rounds']} rounds, {stats['syncs']} syncs, "
+                f"rel {rel:.1e} ({device.type}, torch)",
+                "; ".join(parts)
+                + ("; target <= 5 s, <= 300 rounds, < 1e-2" if target else "; target < 1e-2"),
+                f"{t_exact / t_torch:.2f}x",
+                ok,
+            )
+
+
+def sinkhorn_memory_child(batch: int, n: int, device: str) -> None:
+    """Runs in a subprocess: prints JSON {"peak_bytes": ...} of one Sinkhorn forward+backward."""
+    dev = torch.device(device)
+    x, y = shape_like(batch, n, 5, dev)
+    sinkhorn_step(x[:1, :64], y[:1, :64])  # load lazy state outside the window
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        before = torch.cuda.memory_allocated()
+        sinkhorn_step(x, y)
+        torch.cuda.synchronize()
+        peak = torch.cuda.max_memory_allocated() - before
+    else:
+        if not reset_peak_rss():
+            raise RuntimeError("cannot reset the peak RSS (/proc/self/clear_refs)")
+        before = proc_status_bytes("VmRSS")
+        sinkhorn_step(x, y)
+        peak = proc_status_bytes("VmHWM") - before
+    print(json.dumps({"peak_bytes": max(0, peak)}))
+
+
+def sinkhorn_step(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    xg = x.clone().requires_grad_()
+    value = sinkhorn_divergence(xg, y)
+    (grad,) = torch.autograd.grad(value.sum(), xg)
+    return grad
+
+
+def bench_sinkhorn(device: torch.device, quick: bool) -> None:
+    """geomloss's Sinkhorn divergence (the module defaults) against exact EMD: relative value
+    error and the cosine between its gradient and the exact assignment's (B=4), then time and
+    peak memory of forward + backward at B=32 (B=8 with --quick), N=2048."""
+    n = 1024 if quick else 2048
+    for kind in ("trained", "price_war"):
+        x, y = emd_case(kind, 4, n, device)
+        t0 = time.perf_counter()
+        grad = sinkhorn_step(x, y)
+        t_sinkhorn = time.perf_counter() - t0
+        value = sinkhorn_divergence(x, y).double().cpu()
+        xc, yc = x.cpu().double(), y.cpu().double()
+        perm = emd_assignment(xc, yc, method="exact")
+        exact = matched_distance(xc, yc, perm)
+        diff = xc - torch.gather(yc, 1, perm[..., None].expand(-1, -1, 3))
+        exact_grad = diff / torch.sqrt((diff**2).sum(-1, keepdim=True) + 1e-12) / n
+        cosine = torch.nn.functional.cosine_similarity(
+            grad.double().cpu().flatten(1), exact_grad.flatten(1)
+        )
+        rel = (value - exact) / exact
+        row(
+            f"Sinkhorn vs exact EMD N={n} B=4 {kind}",
+            f"rel {rel.min():+.3f}..{rel.max():+.3f}, "
+            f"grad cos {cosine.min():.3f}-{cosine.max():.3f}",
+            f"exact EMD {exact.mean():.4f}; sinkhorn fwd+bwd {t_sinkhorn:.2f} s ({device.type})",
+            "-",
+            None,
+        )
+    batch = 8 if quick else 32
+    x, y = shape_like(batch, n, 5, device)
+    t_run = best_time(lambda: sinkhorn_step(x, y), 1, device)
+    out = subprocess.run(
+        [sys.executable, __file__, "--_child-sinkhorn-mem", str(batch), str(n), device.type],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    peak = json.loads(out.stdout.strip().splitlines()[-1])["peak_bytes"] / 2**20
+    row(
+        f"Sinkhorn fwd+bwd B={batch} N=M={n}",
+        f"{t_run:.2f} s, peak {peak:.0f} MiB ({device.type})",
+        f"one (B, N, N) float32 matrix = {batch * n * n * 4 / 2**20:.0f} MiB",
+        "-",
+        None,
+    )
+
+
 # ---------------------------------------------------------------- FPS and ball query
 
 
@@ -324,12 +475,19 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats, smaller sizes")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--only", choices=["chamfer", "emd", "sampling"], default=None)
+    parser.add_argument(
+        "--only", choices=["chamfer", "emd", "emd-solvers", "sinkhorn", "sampling"], default=None
+    )
     parser.add_argument("--_child-chamfer-mem", nargs=4, help=argparse.SUPPRESS)
+    parser.add_argument("--_child-sinkhorn-mem", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     child = args._child_chamfer_mem
     if child:
         chamfer_memory_child(child[0], int(child[1]), int(child[2]), child[3])
+        return 0
+    if args._child_sinkhorn_mem:
+        batch, n, dev = args._child_sinkhorn_mem
+        sinkhorn_memory_child(int(batch), int(n), dev)
         return 0
     device = torch.device(args.device)
     load = os.getloadavg()
@@ -345,6 +503,10 @@ def main() -> int:
         bench_sampling(device, args.quick)
     if args.only in (None, "emd"):
         bench_emd(device, args.quick)
+    if args.only in (None, "emd-solvers"):
+        bench_emd_solvers(device, args.quick)
+    if args.only in (None, "sinkhorn"):
+        bench_sinkhorn(device, args.quick)
     print_table()
     return 0
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +13,12 @@ import torch
 from glissando.ops import auction_assignment, emd, emd_assignment, emd_naive, matched_distance
 from glissando.ops.emd import auction_cpu_path
 
+_spec = importlib.util.spec_from_file_location(
+    "bench_ops", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_ops.py"
+)
+bench_ops = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench_ops)
+price_war_clouds = bench_ops.price_war_clouds  # the benchmark's price-war case
 emd_module = importlib.import_module("glissando.ops.emd")  # the package attribute is the function
 numba_module = importlib.import_module("glissando.ops.emd.numba_auction")
 numpy_module = importlib.import_module("glissando.ops.emd.numpy_auction")
@@ -252,21 +260,6 @@ def _clouds(kind: str, seed: int, batch: int, n: int):
     if kind == "price_war":
         return price_war_clouds(batch, n, seed)
     raise ValueError(kind)
-
-
-def price_war_clouds(batch: int, n: int, seed: int):
-    """An untrained network's output against its target: a random two-layer ReLU map of
-    Gaussian samples (a smooth, lopsided blob) with half the spread of a uniform cube of
-    side 1 centred at 0 (the device auction's price-war case, docs/ops.md)."""
-    g = torch.Generator().manual_seed(seed)
-    y = torch.rand(batch, n, 3, generator=g) - 0.5
-    z = torch.randn(batch, n, 3, generator=g)
-    w1 = torch.randn(batch, 3, 64, generator=g) / 3**0.5
-    w2 = torch.randn(batch, 64, 3, generator=g) / 8
-    x = torch.relu(z @ w1) @ w2
-    x = x - x.mean(dim=1, keepdim=True)
-    x = x * (0.5 * y.std(dim=1, keepdim=True).mean() / x.std(dim=1, keepdim=True))
-    return x, y
 
 
 _KINDS = ("cube", "shape", "duplicates", "self", "coincident")

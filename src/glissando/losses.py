@@ -36,7 +36,7 @@ from glissando.geometry import canonicalize_symmetric_rotation
 from glissando.ops import value_checks_enabled
 
 #: Shape-loss choices of ``LossConfig.shape``.
-SHAPE_LOSSES = ("emd", "chamfer", "none")
+SHAPE_LOSSES = ("emd", "chamfer", "sinkhorn", "none")
 #: ``LossConfig.pose_form``: "coupled" = the paper's per-point loss on the full predicted pose,
 #: scale included (``s_hat R_hat x + t_hat`` against ``s R x + t``; the paper's has no scale);
 #: "decoupled" = rotation and translation terms separated (see :func:`decoupled_pose_loss`).
@@ -224,7 +224,9 @@ def shape_loss(
 
     ``kind="emd"``: mean matched Euclidean distance (needs ``N == M``; ``emd_cpu_path``: the
     auction's CPU implementation, :func:`glissando.ops.emd`); ``"chamfer"``: squared NN
-    distances, mean per direction, summed.
+    distances, mean per direction, summed; ``"sinkhorn"``: geomloss's debiased Sinkhorn
+    divergence with Euclidean cost (:func:`glissando.ops.sinkhorn_divergence`, default blur and
+    scaling; input units like EMD; N and M may differ).
     """
     from glissando import ops
 
@@ -238,6 +240,8 @@ def shape_loss(
         return ops.emd(pred, gt, method=emd_method, cpu_path=emd_cpu_path)
     if kind == "chamfer":
         return ops.chamfer_distance(pred, gt)
+    if kind == "sinkhorn":
+        return ops.sinkhorn_divergence(pred, gt)
     raise ValueError(f"unknown shape loss {kind!r}; expected one of {SHAPE_LOSSES}")
 
 

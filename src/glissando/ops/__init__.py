@@ -1,5 +1,5 @@
-"""Point-cloud ops: Chamfer, EMD, farthest-point sampling, ball query, RoIAlign at points (and an
-ONNX-exportable adaptive average pool).
+"""Point-cloud ops: Chamfer, EMD, Sinkhorn divergence, farthest-point sampling, ball query,
+RoIAlign at points (and an ONNX-exportable adaptive average pool).
 
 Every fast op has an obviously-correct twin in the same module (``*_naive``, and ``*_torch`` for
 the index ops' GPU path); tests/test_ops_*.py compare values, gradients and indices. Conventions
@@ -25,6 +25,7 @@ from glissando.ops.emd import (
     emd_naive,
     matched_distance,
 )
+from glissando.ops.emd.sinkhorn import sinkhorn_divergence, sinkhorn_divergence_naive
 from glissando.ops.hierarchy import build_point_hierarchy
 from glissando.ops.pooling import AdaptiveAvgPool2d, adaptive_avg_pool2d, adaptive_avg_pool2d_naive
 from glissando.ops.roi import roi_align_points, roi_align_points_naive
@@ -60,6 +61,8 @@ __all__ = [
     "nearest_neighbor_indices",
     "roi_align_points",
     "roi_align_points_naive",
+    "sinkhorn_divergence",
+    "sinkhorn_divergence_naive",
     "value_check_mode",
     "value_checks",
     "value_checks_enabled",
