@@ -154,25 +154,31 @@ def reset_peak_rss() -> bool:
         return False
 
 
-def chamfer_memory_child(name: str, batch: int, n: int, device: str) -> None:
-    """Runs in a subprocess: prints JSON {"peak_bytes": ...} for one forward+backward."""
-    dev = torch.device(device)
-    x, y = clouds(batch, n, n, 0, dev)
-    chamfer_step(name, x[:, :8], y[:, :8])  # load kernels and lazy state outside the window
+def print_peak_memory(step, dev: torch.device) -> None:
+    """In a subprocess: prints JSON {"peak_bytes": ...}, the peak memory growth of ``step()``
+    (CUDA: max allocated; CPU: peak RSS after resetting the mark)."""
     if dev.type == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         before = torch.cuda.memory_allocated()
-        chamfer_step(name, x, y)
+        step()
         torch.cuda.synchronize()
         peak = torch.cuda.max_memory_allocated() - before
     else:
         if not reset_peak_rss():
             raise RuntimeError("cannot reset the peak RSS (/proc/self/clear_refs)")
         before = proc_status_bytes("VmRSS")
-        chamfer_step(name, x, y)
+        step()
         peak = proc_status_bytes("VmHWM") - before
     print(json.dumps({"peak_bytes": max(0, peak)}))
+
+
+def chamfer_memory_child(name: str, batch: int, n: int, device: str) -> None:
+    """Runs in a subprocess: prints JSON {"peak_bytes": ...} for one forward+backward."""
+    dev = torch.device(device)
+    x, y = clouds(batch, n, n, 0, dev)
+    chamfer_step(name, x[:, :8], y[:, :8])  # load kernels and lazy state outside the window
+    print_peak_memory(lambda: chamfer_step(name, x, y), dev)
 
 
 def chamfer_memory(name: str, batch: int, n: int, device: torch.device) -> float:
@@ -359,27 +365,15 @@ def sinkhorn_memory_child(batch: int, n: int, device: str) -> None:
     dev = torch.device(device)
     x, y = shape_like(batch, n, 5, dev)
     sinkhorn_step(x[:1, :64], y[:1, :64])  # load lazy state outside the window
-    if dev.type == "cuda":
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-        before = torch.cuda.memory_allocated()
-        sinkhorn_step(x, y)
-        torch.cuda.synchronize()
-        peak = torch.cuda.max_memory_allocated() - before
-    else:
-        if not reset_peak_rss():
-            raise RuntimeError("cannot reset the peak RSS (/proc/self/clear_refs)")
-        before = proc_status_bytes("VmRSS")
-        sinkhorn_step(x, y)
-        peak = proc_status_bytes("VmHWM") - before
-    print(json.dumps({"peak_bytes": max(0, peak)}))
+    print_peak_memory(lambda: sinkhorn_step(x, y), dev)
 
 
-def sinkhorn_step(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def sinkhorn_step(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One forward + backward of the divergence (module defaults): (value (B,), grad of x)."""
     xg = x.clone().requires_grad_()
     value = sinkhorn_divergence(xg, y)
     (grad,) = torch.autograd.grad(value.sum(), xg)
-    return grad
+    return value.detach(), grad
 
 
 def bench_sinkhorn(device: torch.device, quick: bool) -> None:
@@ -390,9 +384,9 @@ def bench_sinkhorn(device: torch.device, quick: bool) -> None:
     for kind in ("trained", "price_war"):
         x, y = emd_case(kind, 4, n, device)
         t0 = time.perf_counter()
-        grad = sinkhorn_step(x, y)
+        value, grad = sinkhorn_step(x, y)
         t_sinkhorn = time.perf_counter() - t0
-        value = sinkhorn_divergence(x, y).double().cpu()
+        value = value.double().cpu()
         xc, yc = x.cpu().double(), y.cpu().double()
         perm = emd_assignment(xc, yc, method="exact")
         exact = matched_distance(xc, yc, perm)
