@@ -20,9 +20,20 @@ model:
   # (not the paper's category-agnostic setting: there the head was right for ~85% of the unseen
   # objects and the wrong ~15% cost more Chamfer than the right ones saved; docs/results.md).
   category_input: true
-  # Pose and scale from the U-Net bottleneck instead of the point decoder's last layer (the
-  # paper's "image" ablation): 10deg10cm 10.8% vs 7.6% in the same run (docs/results.md).
+  # Pose and scale from the U-Net (the paper's "image" ablation): 10deg10cm 10.8% vs 7.6% from
+  # the point decoder's last layer in the same run; from Feature 1 (stride 8, 8 x 8 cells of the
+  # 64-pixel crop) rather than the 2 x 2 bottleneck, which keeps where the handle or lens is.
   pose_head: image
+  image_pose_source: feature1
+  image_pose_pool: 8
+  # Beyond the paper (docs/model.md, "Pose options"; docs/results.md, "Pose"): the rotation
+  # relative to the crop centre's viewing ray (an egocentric rotation hides ~15 deg of it from
+  # the crop), the symmetry axis and the spin as 12 bins, and size and depth as residuals from
+  # the category means. Together: rotation 44.4 -> 31.1 deg, 10deg10cm 8.7% -> 12.8%,
+  # translation 16.4 -> 14.6 cm (the category mean: 15.8) on camera_test.
+  rotation_frame: allocentric
+  rotation_repr: axis_twist
+  pose_prior: true
 data:
   dataset: nocs
   root: runs/demo/data
@@ -43,6 +54,10 @@ loss:
   w_kld: 100000.0         # the paper's 1:100 shape:KL ratio (used with the point encoder)
   w_pose: 10.0
   pose_form: decoupled    # rotation gradient does not vanish while the depth is still off
+  # The rotation as its own term under the evaluation's symmetry rule (axis distance, spin
+  # cross-entropy); the pose term is then the translation alone.
+  rotation_loss: axes
+  w_rotation: 3.0
   w_scale: 1.0
   w_category: 30.0
   symmetry: canonicalize

@@ -48,6 +48,8 @@ def tiny_overrides(root: Path, **extra) -> list[str]:
         "loss.w_scale": 10.0,
         "loss.pose_form": "coupled",
         "loss.rotation_weight": 1.0,
+        "loss.rotation_loss": "per_point",
+        "loss.w_rotation": 1.0,
         "loss.w_category": 0.0,
         "data.augment": False,
         # ... and the paper's network (the demo trains Glissando-Net* with extras).
@@ -58,6 +60,11 @@ def tiny_overrides(root: Path, **extra) -> list[str]:
         "model.category_to_decoder": False,
         "model.category_templates": False,
         "model.category_input": False,
+        "model.rotation_frame": "camera",
+        "model.rotation_repr": "quaternion",
+        "model.pose_prior": False,
+        "model.image_pose_source": "bottleneck",
+        "model.image_pose_pool": 4,
     }
     values.update(extra)
     return [f"{k}={v}" for k, v in values.items()]
