@@ -10,6 +10,17 @@ import torch
 
 from glissando.model import GlissandoConfig, GlissandoNet
 
+#: The pose options beyond the paper, all on (docs/model.md, "Pose options"), for the tests of
+#: the export and the training step; ``rotation_repr`` is the tests' parameter.
+POSE_OPTIONS = {
+    "num_categories": 6,
+    "category_input": True,
+    "rotation_frame": "allocentric",
+    "pose_prior": True,
+    "pose_head": "image",
+    "image_pose_source": "feature1",
+}
+
 
 def perturbed_tiny_model(**overrides) -> GlissandoNet:
     """``GlissandoConfig.tiny()`` (with ``overrides`` of its fields) in eval mode with weights

@@ -12,7 +12,7 @@ pytest.importorskip("onnx", reason="ONNX export needs the [export] extra (onnx)"
 pytest.importorskip("onnxruntime", reason="ONNX tests need the [export] extra (onnxruntime)")
 
 from _synth_fixture import tiny_data_root
-from _tiny_model import perturbed_tiny_model
+from _tiny_model import POSE_OPTIONS, perturbed_tiny_model
 from glissando.errors import UserError  # noqa: E402
 from glissando.export import ONNX_INPUTS, ONNX_OUTPUTS, export_onnx, onnx_session  # noqa: E402
 from glissando.model import GlissandoNet  # noqa: E402
@@ -223,15 +223,7 @@ def test_models_that_take_the_category_export_a_category_input(tmp_path):
 def test_pose_options_export_camera_frame_poses_equal_to_pytorch(rotation_repr):
     """The allocentric frame, the 6D / axis-twist heads and the category-mean prior are part of
     the exported graph: onnxruntime returns the same camera-frame pose as the network."""
-    model = perturbed_tiny_model(
-        num_categories=6,
-        category_input=True,
-        rotation_repr=rotation_repr,
-        rotation_frame="allocentric",
-        pose_prior=True,
-        pose_head="image",
-        image_pose_source="feature1",
-    )
+    model = perturbed_tiny_model(rotation_repr=rotation_repr, **POSE_OPTIONS)
     model.set_pose_prior(
         torch.log(torch.linspace(0.1, 0.4, 6)), torch.tensor([[0.02, -0.01, -1.2]]).repeat(6, 1)
     )

@@ -13,6 +13,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from _sync_guard import HostSyncError, forbid_host_sync
+from _tiny_model import POSE_OPTIONS
 from glissando import losses
 from glissando.geometry import quaternion_to_matrix
 from glissando.losses import LossConfig, glissando_loss
@@ -387,14 +388,7 @@ def test_pose_options_training_step_has_no_host_sync(rotation_repr, monkeypatch)
     # The symmetry rule of the axes loss is evaluated on the device (categories' tensor rule).
     torch.manual_seed(0)
     config = GlissandoConfig.tiny().replace(
-        num_categories=6,
-        category_input=True,
-        point_encoder=False,
-        rotation_repr=rotation_repr,
-        rotation_frame="allocentric",
-        pose_prior=True,
-        pose_head="image",
-        image_pose_source="feature1",
+        point_encoder=False, rotation_repr=rotation_repr, **POSE_OPTIONS
     )
     model = GlissandoNet(config).train()
     batch = _training_batch(config, b=4)

@@ -113,15 +113,8 @@ def aggregate(records: Sequence[Mapping[str, Any]], categories: Sequence[str]) -
     out: dict[str, dict[str, float]] = {}
     for category in categories:
         rows = [r for r in records if r["category"] == category]
-        if not rows:
-            continue
-        entry: dict[str, float] = {"count": len(rows)}
-        for name in OBJECT_METRICS:
-            values = [r[name] for r in rows if name in r and np.isfinite(r[name])]
-            if values:
-                entry[name] = float(np.mean(values))
-        entry.update(_category_statistics(rows))
-        out[category] = entry
+        if rows:
+            out[category] = _summary(rows)
     present = [c for c in categories if c in out]
     overall: dict[str, float] = {"count": int(sum(out[c]["count"] for c in present))}
     for name in (*OBJECT_METRICS, *CATEGORY_STATISTICS):
@@ -129,14 +122,20 @@ def aggregate(records: Sequence[Mapping[str, Any]], categories: Sequence[str]) -
         if values:
             overall[name] = float(np.mean(values))
     out["overall"] = overall
-    everything: dict[str, float] = {"count": len(records)}
-    for name in OBJECT_METRICS:
-        values = [r[name] for r in records if name in r and np.isfinite(r[name])]
-        if values:
-            everything[name] = float(np.mean(values))
-    everything.update(_category_statistics(records))
-    out["all_objects"] = everything
+    out["all_objects"] = _summary(records)
     return out
+
+
+def _summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """The count, the mean of every metric of :data:`OBJECT_METRICS` over ``rows`` (finite
+    values) and the :data:`CATEGORY_STATISTICS`."""
+    entry: dict[str, float] = {"count": len(rows)}
+    for name in OBJECT_METRICS:
+        values = [r[name] for r in rows if name in r and np.isfinite(r[name])]
+        if values:
+            entry[name] = float(np.mean(values))
+    entry.update(_category_statistics(rows))
+    return entry
 
 
 def _category_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
