@@ -365,3 +365,21 @@ def test_category_term_is_the_cross_entropy_of_one_based_ids_and_checks_its_inpu
         glissando_loss(output, batch, config)
     with pytest.raises(ValueError, match="loss.w_category"):
         LossConfig(w_category=-1.0)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("optim.milestones=5", "optim.milestones must be a list of epochs"),
+        ("optim.gammas=abc", "optim.gammas must be a list of numbers"),
+        ("seed=1000000000000000000000000000000", r"seed must be an integer in 0 \.\. 2\*\*32"),
+        ("trainer.max_epochs=-1", "both -1"),
+    ],
+)
+def test_training_config_values_of_the_wrong_kind_are_user_errors(override, message):
+    # Each of these once reached a Python error (len() of an int, a seed numpy cannot take,
+    # int(inf) epochs) instead of a message naming the key.
+    from glissando.train.config import load_config
+
+    with pytest.raises(UserError, match=message):
+        load_config(CONFIGS / "demo.yaml", [override])  # validates the resolved config

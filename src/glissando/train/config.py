@@ -194,7 +194,8 @@ def _is_number(value: Any) -> bool:
 #: Value rules of the scalar keys (checked before any work, so that a bad value fails at once,
 #: not minutes later inside Lightning): (test, what the message says is expected).
 VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
-    "seed": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    # Below 2**32: the seed is handed to numpy, torch and Lightning, which take 32-bit seeds.
+    "seed": (lambda v: _is_int(v) and 0 <= v < 2**32, "an integer in 0 .. 2**32 - 1"),
     "name": (lambda v: isinstance(v, str) and v != "" and "/" not in v, "a name without '/'"),
     "data.root": (lambda v: isinstance(v, str | os.PathLike) and str(v) != "", "a folder path"),
     "data.num_points": (lambda v: v is None or (_is_int(v) and v >= 1), "null or an integer >= 1"),
@@ -303,6 +304,8 @@ def validate_config(config: dict, source: str = "config") -> dict:
         )
     if not (isinstance(optim["lr"], (int, float)) and optim["lr"] > 0):
         raise UserError(f"{source}: optim.lr must be a number > 0, got {optim['lr']!r}")
+    # The scalar and list rules first: the checks below read lengths and orders of them.
+    check_values(config, source)
     milestones, gammas = optim["milestones"] or [], optim["gammas"] or []
     if len(milestones) != len(gammas):
         raise UserError(
@@ -312,7 +315,11 @@ def validate_config(config: dict, source: str = "config") -> dict:
     if list(milestones) != sorted(milestones):
         raise UserError(f"{source}: optim.milestones must be increasing, got {milestones}")
     trainer = config["trainer"]
-    check_values(config, source)
+    if trainer["max_epochs"] == -1 and trainer["max_steps"] == -1:
+        raise UserError(
+            f"{source}: trainer.max_epochs and trainer.max_steps are both -1 (no limit): set "
+            "one of them"
+        )
     check_trainer_choices(trainer, source)
     if trainer["monitor_mode"] not in ("min", "max"):
         raise UserError(f"{source}: trainer.monitor_mode must be min or max")
