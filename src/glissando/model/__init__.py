@@ -9,11 +9,10 @@
 from __future__ import annotations
 
 from glissando.model.config import GlissandoConfig
+from glissando.model.fast import FastGlissandoNet, fast_inference
 from glissando.model.glissando import (
-    FastGlissandoNet,
     GlissandoNet,
     GlissandoOutput,
-    fast_inference,
     format_parameter_breakdown,
     parameter_breakdown,
     predicted_category_ids,
