@@ -58,7 +58,12 @@ loss:
   # cross-entropy); the pose term is then the translation alone.
   rotation_loss: axes
   w_rotation: 3.0
-  w_scale: 1.0
+  # The size stays the category's training-set mean (model.pose_prior; the scale head's
+  # zero-initialised output gets no gradient). The generator draws each size uniformly in a
+  # per-category range, independent of the shape, so a masked crop reveals almost nothing of
+  # it: the bound is 14.1% against the mean's 14.5% on camera_test, and with w_scale 1 the head
+  # learned the training instances' sizes (15.5%, worse than the mean; docs/results.md, Pose).
+  w_scale: 0.0
   w_category: 30.0
   symmetry: canonicalize
 optim:
