@@ -227,6 +227,13 @@ class NOCSDataset(Dataset):
             for r in self.records
         ]
 
+    def sample_rotations(self) -> tuple[np.ndarray, list[str]]:
+        """Every sample's ground-truth rotation from the index, without loading an image:
+        ``(N, 3, 3)`` float64, canonical -> camera, and its category, in sample order (the
+        pose-balanced sampler's input, `glissando.train.data.pose_balance_weights`)."""
+        rotations = np.asarray([r["R"] for r in self.records], dtype=np.float64).reshape(-1, 3, 3)
+        return rotations, [r["category"] for r in self.records]
+
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation stream (call once per epoch when augmenting)."""
         self.epoch = int(epoch)

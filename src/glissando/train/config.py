@@ -50,6 +50,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         # for small sets trained for many epochs (memory: docs/training.md).
         "cache_windows": False,
         "shuffle": True,  # shuffle the training set every epoch
+        # Draw rare poses (a lying bottle) as often as common ones: weights from the density of
+        # the symmetry axis per category (glissando.train.data.pose_balance_weights; NOCS)
+        "pose_balance": False,
     },
     "loss": {
         "shape": "emd",
@@ -206,6 +209,7 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "data.augment": (lambda v: isinstance(v, bool), "true or false"),
     "data.cache_windows": (lambda v: isinstance(v, bool), "true or false"),
     "data.shuffle": (lambda v: isinstance(v, bool), "true or false"),
+    "data.pose_balance": (lambda v: isinstance(v, bool), "true or false"),
     "optim.weight_decay": (lambda v: _is_number(v) and v >= 0, "a number >= 0"),
     "optim.warmup_steps": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
     "optim.milestones": (
@@ -328,6 +332,11 @@ def validate_config(config: dict, source: str = "config") -> dict:
     data = config["data"]
     if not isinstance(data["train_splits"], list) or not data["train_splits"]:
         raise UserError(f"{source}: data.train_splits must be a non-empty list of split names")
+    if data["pose_balance"] and not data["shuffle"]:
+        raise UserError(
+            f"{source}: data.pose_balance draws the training samples at random: it needs "
+            "data.shuffle: true"
+        )
     from glissando.data.options import unknown_split
     from glissando.data.registry import dataset_spec
 

@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 
 from glissando.data.options import DatasetOptions
@@ -97,6 +98,93 @@ def validation_samples(dataset, data_cfg: Mapping):
     return select_samples(dataset, listed, where=f"data.val_samples {path}")
 
 
+#: Kernel width of `pose_balance_weights` (degrees between symmetry axes): poses closer than
+#: this count as the same pose. Wide enough that the camera's elevation spread of upright
+#: objects is one mode, narrow enough to keep a lying bottle apart from a standing one.
+POSE_BALANCE_BANDWIDTH_DEG = 20.0
+#: Cap of a sample's weight, as a multiple of its category's median weight: one stray pose
+#: (a mislabelled or unique frame) is not drawn every batch.
+POSE_BALANCE_MAX_RATIO = 10.0
+#: Reference axes per category for the density (a random subset on large sets: the cost is
+#: samples x references).
+POSE_BALANCE_REFERENCES = 4000
+
+
+def sample_rotations(dataset) -> tuple[np.ndarray, list[str]]:
+    """Ground-truth rotations ``(N, 3, 3)`` and categories of every sample of ``dataset`` in its
+    order, from the datasets' indexes (through ConcatDataset, Subset and SkipBadSamples), for
+    ``data.pose_balance``; a dataset without an index of rotations is a UserError naming the
+    option."""
+    if isinstance(dataset, torch.utils.data.ConcatDataset):
+        parts = [sample_rotations(part) for part in dataset.datasets]
+        return (
+            np.concatenate([p[0] for p in parts]),
+            [c for p in parts for c in p[1]],
+        )
+    if isinstance(dataset, torch.utils.data.Subset):
+        rotations, categories = sample_rotations(dataset.dataset)
+        indices = list(dataset.indices)
+        return rotations[indices], [categories[i] for i in indices]
+    if isinstance(dataset, SkipBadSamples | EpochTaggedDataset):
+        return sample_rotations(dataset.dataset)
+    if not callable(getattr(dataset, "sample_rotations", None)):
+        raise UserError(
+            f"data.pose_balance: the {type(dataset).__name__} of data.dataset has no index of "
+            "rotations to balance by (NOCS has one); set data.pose_balance: false"
+        )
+    return dataset.sample_rotations()
+
+
+def pose_balance_weights(
+    rotations,
+    categories: list[str],
+    bandwidth_deg: float = POSE_BALANCE_BANDWIDTH_DEG,
+    max_ratio: float = POSE_BALANCE_MAX_RATIO,
+    references: int = POSE_BALANCE_REFERENCES,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Sampling weights ``(N,)`` that draw every pose of a category about as often: the inverse
+    of a kernel density of the sample's symmetry axis among its category's samples.
+
+    The axis is the rotated canonical +y (the symmetry axis of bottles, bowls and cans, the up
+    axis of the others: ``rotations[:, :, 1]``, camera frame), so a rare pose such as a lying
+    bottle (the generator lays 15% of bottles and cans down) is drawn as often as the common
+    upright one, while the spin about the axis, uniform in the data, stays unweighted. The
+    kernel is von Mises-Fisher, ``exp(kappa (a . b - 1))`` with ``kappa = 1 / bandwidth^2``
+    (radians). Weights are capped at ``max_ratio`` times the category's median and scaled so
+    each category keeps its share of the draws (the category frequencies are unchanged).
+
+    Args:
+        rotations: ``(N, 3, 3)`` rotations canonical -> camera.
+        categories: ``N`` category names.
+    """
+    rotations = np.asarray(rotations, dtype=np.float64)
+    if rotations.ndim != 3 or rotations.shape[1:] != (3, 3):
+        raise ValueError(f"rotations must have shape (N, 3, 3), got {rotations.shape}")
+    if len(categories) != len(rotations):
+        raise ValueError(f"{len(categories)} categories for {len(rotations)} rotations")
+    if not bandwidth_deg > 0 or not max_ratio >= 1:
+        raise ValueError(
+            f"need bandwidth_deg > 0 and max_ratio >= 1, got {bandwidth_deg}, {max_ratio}"
+        )
+    axes = rotations[:, :, 1]
+    axes = axes / np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-12)
+    kappa = 1.0 / np.radians(bandwidth_deg) ** 2
+    rng = np.random.default_rng(seed)
+    weights = np.zeros(len(axes))
+    names = np.asarray(categories, dtype=object)
+    for category in sorted(set(categories)):
+        members = np.flatnonzero(names == category)
+        reference = axes[members]
+        if len(members) > references:
+            reference = reference[rng.choice(len(members), references, replace=False)]
+        density = np.exp(kappa * (axes[members] @ reference.T - 1.0)).mean(axis=1)
+        w = 1.0 / density
+        w = np.minimum(w, max_ratio * np.median(w))
+        weights[members] = w * len(members) / w.sum()
+    return torch.as_tensor(weights, dtype=torch.float64)
+
+
 class EpochSampler:
     """Indices of one epoch: a permutation seeded by ``(seed, epoch)`` (or ``0..n-1``), padded to a
     multiple of ``world`` by repeating its start, of which rank ``r`` takes ``r, r + world, ...``
@@ -105,6 +193,10 @@ class EpochSampler:
     ``skip(epoch, n)`` makes the next iteration of that epoch start at its ``n``-th index, so a run
     resumed mid-epoch sees exactly the samples the killed run had not reached. ``len`` stays the
     full epoch length (Lightning counts the batches already done).
+
+    With ``weights`` (``(size,)``, shuffle only) an epoch is ``size`` draws with replacement,
+    each index with probability proportional to its weight (``data.pose_balance``), seeded
+    as the permutation.
 
     With ``tag_epoch`` it yields ``epoch * size + index`` instead of ``index``, for an
     :class:`EpochTaggedDataset`: the augmentation of a sample then changes from epoch to epoch also
@@ -119,8 +211,21 @@ class EpochSampler:
         rank: int = 0,
         world: int = 1,
         tag_epoch: bool = False,
+        weights: torch.Tensor | None = None,
     ):
         self.size, self.shuffle, self.seed = int(size), bool(shuffle), int(seed)
+        if weights is not None:
+            weights = torch.as_tensor(weights, dtype=torch.float64)
+            if not self.shuffle:
+                raise ValueError("EpochSampler: weights need shuffle=True")
+            if weights.shape != (self.size,) or not bool((weights >= 0).all()):
+                raise ValueError(
+                    f"EpochSampler: weights must be ({self.size},) and >= 0, "
+                    f"got {tuple(weights.shape)}"
+                )
+            if self.size and not float(weights.sum()) > 0:
+                raise ValueError("EpochSampler: the weights sum to zero")
+        self.weights = weights
         self.rank, self.world = int(rank), int(world)
         self.tag_epoch = bool(tag_epoch)
         self.epoch = 0
@@ -135,7 +240,12 @@ class EpochSampler:
     def indices(self) -> list[int]:
         if self.shuffle:
             generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-            order = torch.randperm(self.size, generator=generator).tolist()
+            if self.weights is not None and self.size:
+                order = torch.multinomial(
+                    self.weights, self.size, replacement=True, generator=generator
+                ).tolist()
+            else:
+                order = torch.randperm(self.size, generator=generator).tolist()
         else:
             order = list(range(self.size))
         total = -(-self.size // self.world) * self.world
@@ -244,7 +354,13 @@ class GlissandoDataModule(pl.LightningDataModule):
         # Our own sampler: a seeded permutation per epoch, split across ranks (Lightning's
         # automatic DistributedSampler always shuffles training data), which a resumed run
         # can fast-forward to the batch it stopped at (see GlissandoLightningModule).
-        sampler = EpochSampler(len(dataset), shuffle, self.seed, rank, world, training)
+        weights = None
+        if training and shuffle and self.data_cfg["pose_balance"]:
+            rotations, categories = sample_rotations(dataset)
+            weights = pose_balance_weights(rotations, categories, seed=self.seed)
+        sampler = EpochSampler(
+            len(dataset), shuffle, self.seed, rank, world, training, weights=weights
+        )
         if training:
             dataset = EpochTaggedDataset(dataset)
             module = None if trainer is None else trainer.lightning_module
@@ -287,8 +403,6 @@ def fit_pose_prior(
     ``translation (C, 3)`` = mean ``(du, dv, log z S / f)`` of
     `glissando.model.encode_translation` in the sample's crop; class ``k`` = ``category_id k +
     1``. A bad sample is skipped; a category without samples is an error naming it."""
-    import numpy as np
-
     from glissando.model import encode_translation
 
     order = np.random.default_rng(seed).permutation(len(dataset))[:max_samples]
