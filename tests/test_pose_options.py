@@ -257,6 +257,42 @@ def test_the_untrained_network_with_the_prior_predicts_the_category_means():
     assert (moved.translation[:, 2] - out.translation[:, 2].detach()).abs().min() > 1e-6
 
 
+def test_without_a_scale_loss_the_size_stays_the_category_mean_while_the_pose_learns():
+    """The demo's ``loss.w_scale: 0``: the zero-initialised scale residual gets no gradient, so
+    after Adam steps the size is still exactly the prior's category mean."""
+    torch.manual_seed(0)
+    model = GlissandoNet(demo_like_config(pose_prior=True))
+    log_scale = torch.log(torch.tensor([0.1, 0.2, 0.3, 0.15, 0.4, 0.12]))
+    model.set_pose_prior(log_scale, torch.tensor([[0.0, 0.0, -1.5]] * 6))
+    B = 4
+    image = torch.rand(B, 3, 32, 32)
+    K = torch.tensor([[40.0, 0, 15.5], [0, 41.0, 12.5], [0, 0, 1]]).repeat(B, 1, 1)
+    ids = torch.tensor([1, 3, 5, 6])
+    batch = {
+        "points": torch.rand(B, model.config.num_points, 3) - 0.5,
+        "R": random_rotations(B, seed=9).float(),
+        "t": torch.tensor([[0.05, -0.02, 0.7]]).repeat(B, 1),
+        "s": torch.tensor([0.25, 0.1, 0.5, 0.3]),
+        "symmetric": torch.tensor([True, False, False, False]),
+        "category": ["bottle", "camera", "laptop", "mug"],
+        "handle_visible": torch.ones(B, dtype=torch.bool),
+    }
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    before = model(image, K, category_id=ids).translation.detach()
+    for w_scale, moves in ((0.0, False), (1.0, True)):
+        config = LossConfig(shape="none", pose_form="decoupled", w_scale=w_scale)
+        for _ in range(3):
+            optimizer.zero_grad()
+            glissando_loss(model(image, K, category_id=ids), batch, config)["loss"].backward()
+            optimizer.step()
+        out = model(image, K, category_id=ids)
+        assert (out.translation - before).abs().max() > 1e-4
+        if moves:  # the same steps with the scale term do move the size
+            assert (out.scale - log_scale[ids - 1].exp()).abs().max() > 1e-4
+        else:
+            torch.testing.assert_close(out.scale, log_scale[ids - 1].exp(), rtol=0, atol=0)
+
+
 def test_the_prior_is_checked_and_saved_with_the_weights():
     with pytest.raises(UserError, match="pose_prior needs the category"):
         GlissandoConfig.tiny().replace(pose_prior=True)

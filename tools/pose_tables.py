@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-CATEGORIES = ("bottle", "bowl", "camera", "can", "laptop", "mug")
+from glissando.categories import NOCS_CATEGORIES as CATEGORIES
 
 
 def _value(entry: dict, key: str, scale: float = 1.0, digits: int = 1) -> str:
