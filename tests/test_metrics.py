@@ -413,6 +413,235 @@ def test_greedy_pose_match_nan_passes_like_official():
     assert pm.tolist() == [0] and gm.tolist() == [0, -1]
 
 
+# Ties: the official evaluation orders by ``np.argsort(v)[::-1]``, equal values in reverse input
+# order. The reference below is written from the official algorithm's description (docs/metrics.md,
+# "NOCS mAP") with plain Python loops and Python's sort on (value, index) keys, independently of
+# the module's vectorised code.
+
+_SYMMETRIC_NAMES = ("bottle", "bowl", "can")
+
+
+def _official_order(values):
+    """Descending value, equal values in reverse input order."""
+    return sorted(range(len(values)), key=lambda k: (values[k], k), reverse=True)
+
+
+def _reference_rotation_deg(RT_1, RT_2, symmetric):
+    R1 = RT_1[:3, :3] / np.cbrt(np.linalg.det(RT_1[:3, :3]))
+    R2 = RT_2[:3, :3] / np.cbrt(np.linalg.det(RT_2[:3, :3]))
+    if symmetric:
+        y1, y2 = R1[:, 1], R2[:, 1]
+        cos = y1 @ y2 / (np.linalg.norm(y1) * np.linalg.norm(y2))
+    else:
+        cos = (np.trace(R1 @ R2.T) - 1) / 2
+    return math.degrees(math.acos(min(1.0, max(-1.0, cos))))
+
+
+def _reference_ap(entries, num_gt):
+    """VOC all-point AP of pooled ``[(score, hit)]`` in the official order."""
+    precision, recall, hits = [0.0], [0.0], 0
+    for rank, k in enumerate(_official_order([score for score, _ in entries]), start=1):
+        hits += entries[k][1]
+        precision.append(hits / rank)
+        recall.append(hits / num_gt)
+    precision.append(0.0)
+    recall.append(1.0)
+    for i in range(len(precision) - 2, -1, -1):
+        precision[i] = max(precision[i], precision[i + 1])
+    return sum(
+        (recall[i] - recall[i - 1]) * precision[i]
+        for i in range(1, len(recall))
+        if recall[i] != recall[i - 1]
+    )
+
+
+def _reference_nocs_map(results, iou_thresholds, pose_grid, pose_iou=0.1):
+    """Per class name: {metric: AP}, the official way (legacy IoU, pose pre-matched at 0.1)."""
+    names = ["bottle", "bowl", "camera", "can", "laptop", "mug"]
+    iou_hits = {c: {t: [] for t in iou_thresholds} for c in names}
+    pose_hits = {c: {g: [] for g in pose_grid} for c in names}
+    num_gt = dict.fromkeys(names, 0)
+    num_pose_gt = dict.fromkeys(names, 0)
+    for r in results:
+        for c_id, name in enumerate(names, start=1):
+            gts = [j for j in range(len(r["gt_class_ids"])) if r["gt_class_ids"][j] == c_id]
+            preds = [i for i in range(len(r["pred_class_ids"])) if r["pred_class_ids"][i] == c_id]
+            preds = [preds[k] for k in _official_order([r["pred_scores"][i] for i in preds])]
+            num_gt[name] += len(gts)
+            symmetric = {
+                g: name in _SYMMETRIC_NAMES or (name == "mug" and not r["gt_handle_visibility"][g])
+                for g in gts
+            }
+            iou = {
+                (p, g): NM.iou_3d_legacy(
+                    r["pred_RTs"][p],
+                    r["gt_RTs"][g],
+                    r["pred_scales"][p],
+                    r["gt_scales"][g],
+                    symmetric=symmetric[g],
+                )
+                for p in preds
+                for g in gts
+            }
+            assert not any(math.isnan(v) for v in iou.values())  # Python sorts need numbers
+            matched_at = {}
+            for t in sorted({*iou_thresholds, pose_iou}):
+                taken, hit = set(), {}
+                for p in preds:
+                    free = [gts[k] for k in _official_order([iou[p, g] for g in gts])]
+                    free = [g for g in free if g not in taken]
+                    hit[p] = bool(free) and iou[p, free[0]] > t
+                    if hit[p]:
+                        taken.add(free[0])
+                matched_at[t] = (hit, taken)
+                if t in iou_hits[name]:
+                    iou_hits[name][t] += [(r["pred_scores"][p], hit[p]) for p in preds]
+            hit, taken = matched_at[pose_iou]
+            pose_preds = [p for p in preds if hit[p]]
+            pose_gts = [g for g in gts if g in taken]
+            num_pose_gt[name] += len(pose_gts)
+            for deg, cm in pose_grid:
+                used = set()
+                for p in pose_preds:
+                    errors = {
+                        g: (
+                            _reference_rotation_deg(r["pred_RTs"][p], r["gt_RTs"][g], symmetric[g]),
+                            100 * np.linalg.norm(r["pred_RTs"][p][:3, 3] - r["gt_RTs"][g][:3, 3]),
+                        )
+                        for g in pose_gts
+                    }
+                    # Ascending error sum, equal sums in input order.
+                    for g in sorted(pose_gts, key=lambda g: (sum(errors[g]), pose_gts.index(g))):
+                        if g not in used and errors[g][0] <= deg and errors[g][1] <= cm:
+                            used.add(g)
+                            break
+                    else:
+                        g = None
+                    pose_hits[name][deg, cm].append((r["pred_scores"][p], g is not None))
+    out = {}
+    for name in names:
+        entry = {
+            f"IoU{100 * t:g}": _reference_ap(iou_hits[name][t], num_gt[name])
+            for t in iou_thresholds
+        }
+        for deg, cm in pose_grid:
+            entry[f"{deg:g}deg{cm:g}cm"] = (
+                _reference_ap(pose_hits[name][deg, cm], num_pose_gt[name])
+                if num_pose_gt[name]
+                else 0.0
+            )
+        out[name] = entry
+    return out
+
+
+def _tied_results(seed, score_levels, images=30):
+    """Random images with every class present and predictions near their ground truths (some
+    duplicates, some with the wrong class), scores drawn from ``score_levels``: many ties."""
+    rng = np.random.default_rng(seed)
+    results = []
+    for index in range(images):
+        classes = rng.integers(1, 7, rng.integers(1, 4))
+        classes[0] = index % 6 + 1
+        gt_RTs = [
+            srt(
+                rng.normal(0, 0.3, 3) + [0, 0, 1.5],
+                Rotation.random(random_state=seed * 100 + index + k).as_matrix(),
+                rng.uniform(0.1, 0.4),
+            )
+            for k in range(len(classes))
+        ]
+        gt_scales = [e / np.linalg.norm(e) for e in rng.uniform(0.3, 1.0, (len(classes), 3))]
+        pred = []
+        for g, c in enumerate(classes):
+            for _ in range(rng.integers(0, 3)):
+                RT = gt_RTs[g].copy()
+                RT[:3, :3] = RT[:3, :3] @ Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix()
+                RT[:3, 3] += rng.normal(0, 0.03, 3)
+                wrong = rng.random() < 0.1
+                pred.append(
+                    (
+                        rng.integers(1, 7) if wrong else c,
+                        RT,
+                        gt_scales[g] * rng.uniform(0.9, 1.1, 3),
+                    )
+                )
+        results.append(
+            {
+                "gt_class_ids": np.asarray(classes, dtype=np.int64),
+                "gt_RTs": np.array(gt_RTs).reshape(-1, 4, 4),
+                "gt_scales": np.array(gt_scales).reshape(-1, 3),
+                "gt_handle_visibility": rng.integers(0, 2, len(classes)),
+                "pred_class_ids": np.array([c for c, _, _ in pred], dtype=np.int64),
+                "pred_RTs": np.array([RT for _, RT, _ in pred]).reshape(-1, 4, 4),
+                "pred_scales": np.array([e for _, _, e in pred]).reshape(-1, 3),
+                "pred_scores": rng.choice(score_levels, len(pred)),
+            }
+        )
+    return results
+
+
+@pytest.mark.parametrize(("seed", "levels"), [(0, [1.0]), (1, [1.0, 0.5]), (2, [0.9, 0.8, 0.7])])
+def test_nocs_map_ties_match_slow_official_reference(seed, levels):
+    results = _tied_results(seed, levels)
+    grid = [(5, 2), (10, 5), (10, 10)]
+    want = _reference_nocs_map(results, (0.25, 0.5, 0.75), grid)
+    got = NM.nocs_map(results, iou="legacy")
+    assert got["tie_order"] == "official"
+    for name, entry in want.items():
+        for metric, value in entry.items():
+            assert got["per_class"][name][metric] == pytest.approx(value, abs=1e-12), (name, metric)
+    # The data make ties matter: the old rule (ties in input order) gives other values.
+    stable = NM.nocs_map(results, iou="legacy", tie_order="stable")
+    assert any(
+        stable["per_class"][name][metric] != pytest.approx(value, abs=1e-9)
+        for name, entry in want.items()
+        for metric, value in entry.items()
+    )
+
+
+def test_official_descending_order_reverses_ties():
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 2, 5, 17, 200, 3000):
+        values = rng.integers(0, 4, n).astype(np.float64)
+        assert NM.official_descending_order(values).tolist() == _official_order(values.tolist())
+    assert NM.official_descending_order(np.ones(4)).tolist() == [3, 2, 1, 0]
+    # NaN first, as np.argsort puts it last before the reversal.
+    assert NM.official_descending_order([0.5, np.nan, 0.9]).tolist() == [1, 2, 0]
+
+
+def test_tied_scores_decide_the_ap():
+    # One ground truth and two predictions of score 1: P0 12 cm off (exact IoU 0.43, a match at
+    # IoU25 only), then P1 exact. Official: matching takes P1 first (ties reversed), P1 TP, P0 FP;
+    # the AP reverses the tied pooled list [P1, P0] once more: P0 (FP) then P1 (TP) -> AP 1/2 at
+    # every threshold. In input order: P0 takes it at IoU25 (TP, FP -> AP 1); at IoU50 P0 FP,
+    # P1 TP -> AP 1/2.
+    near, exact = srt((0.12, 0, 1)), srt((0, 0, 1))
+    one_image = [
+        _image([(CAMERA_ID, srt((0, 0, 1)))], [(CAMERA_ID, near, 1.0), (CAMERA_ID, exact, 1.0)])
+    ]
+    official = NM.nocs_map(one_image, iou="exact")["per_class"]["camera"]
+    stable = NM.nocs_map(one_image, iou="exact", tie_order="stable")["per_class"]["camera"]
+    assert official["IoU25"] == official["IoU50"] == official["IoU75"] == pytest.approx(0.5)
+    assert stable["IoU25"] == pytest.approx(1.0)
+    assert stable["IoU50"] == stable["IoU75"] == pytest.approx(0.5)
+    # Pooled over images the later image's tied predictions come first: a FP in image 1 and a
+    # TP in image 2, two ground truths: TP, FP -> AP 1/2 x 1; in input order FP, TP -> 1/2 x 1/2.
+    two_images = [
+        _image([(CAMERA_ID, srt((0, 0, 1)))], [(CAMERA_ID, srt((2, 0, 1)), 1.0)]),
+        _image([(CAMERA_ID, srt((0, 0, 1)))], [(CAMERA_ID, srt((0, 0, 1)), 1.0)]),
+    ]
+    pooled = NM.nocs_map(two_images, iou="exact")["per_class"]["camera"]
+    pooled_stable = NM.nocs_map(two_images, iou="exact", tie_order="stable")["per_class"]["camera"]
+    assert pooled["IoU50"] == pytest.approx(0.5)
+    assert pooled_stable["IoU50"] == pytest.approx(0.25)
+    assert NM.voc_ap([False, True], [1.0, 1.0], num_gt=1) == pytest.approx(1.0)
+    assert NM.voc_ap([False, True], [1.0, 1.0], num_gt=1, tie_order="stable") == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="tie_order must be one of 'official', 'stable'"):
+        NM.nocs_map(one_image, tie_order="random")
+    with pytest.raises(ValueError, match="tie_order"):
+        NM.voc_ap([True], [1.0], num_gt=1, tie_order="reverse")
+
+
 def test_nocs_map_input_errors():
     good = _image([(CAMERA_ID, srt())], [(CAMERA_ID, srt(), 1.0)])
     bad = dict(good)

@@ -21,7 +21,15 @@ import numpy as np
 from glissando.categories import NOCS_CATEGORIES, NOCS_SYMMETRIC, rotation_symmetric
 from glissando.metrics import rotation_error_deg, translation_error_cm
 
-__all__ = ["box_corners", "iou_3d", "iou_3d_legacy", "nocs_map", "voc_ap"]
+__all__ = [
+    "TIE_ORDERS",
+    "box_corners",
+    "iou_3d",
+    "iou_3d_legacy",
+    "nocs_map",
+    "official_descending_order",
+    "voc_ap",
+]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -225,11 +233,58 @@ def iou_3d(RT_1, RT_2, scales_1, scales_2, symmetric: bool = False) -> float:
 # --------------------------------------------------------------------------------------------------
 # average precision and the NOCS evaluation
 
+#: The orders of equal values that :func:`nocs_map` and :func:`voc_ap` know (``tie_order``):
+#: ``"official"`` (:func:`official_descending_order`, the default) and ``"stable"`` (ties in input
+#: order, this module's rule before it followed the official code; kept to compare with results
+#: computed that way).
+TIE_ORDERS = ("official", "stable")
 
-def voc_ap(matched, scores, num_gt: int) -> float:
+
+def official_descending_order(values) -> np.ndarray:
+    """Indices ``(n,)`` that order ``values (n,)`` by descending value, ties in **reverse input
+    order** (NaN first): the order of the official NOCS evaluation's ``np.argsort(v)[::-1]``.
+
+    The official code orders a class's predictions by score this way in its per-image matching
+    (``compute_3d_matches``) and again, pooled over all images, in its AP
+    (``compute_ap_from_matches_scores``); it orders one prediction's ground-truth candidates by
+    IoU the same way. Ties are not rare: with ground-truth masks every score is 1, so which of
+    two equal scores comes first decides both which prediction takes a ground truth and where the
+    true positives fall on the precision-recall curve (docs/metrics.md gives the demo's figures
+    in both orders).
+
+    NumPy's default ``argsort`` is not stable, so the official expression gives reverse input
+    order only where that sort happens to keep ties in input order. Measured: NumPy 2.4 (AVX2
+    build) does for all-equal arrays (every length to 5,000, and 10^4 to 10^5: the
+    ground-truth-mask case, per image and pooled); NumPy 1.26 (the introsort of the published
+    numbers' era) does for arrays of at most 16 entries (insertion sort); arrays mixing ties with
+    other values from 5 entries (NumPy 2.4), and any tied array longer than 16 (NumPy 1.26),
+    come back in an order of the sort's internals. A stable sort, reversed, gives the official
+    order wherever the official order is reverse input order, and the same result on every
+    NumPy.
+    """
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    return np.argsort(values, kind="stable")[::-1]
+
+
+def _descending_order(values, tie_order: str) -> np.ndarray:
+    """Indices ordering ``values`` by descending value, ties by ``tie_order`` (TIE_ORDERS)."""
+    if tie_order == "official":
+        return official_descending_order(values)
+    return np.argsort(-np.asarray(values, dtype=np.float64).reshape(-1), kind="stable")
+
+
+def _check_tie_order(tie_order: str) -> None:
+    if tie_order not in TIE_ORDERS:
+        raise ValueError(
+            f"tie_order must be one of {', '.join(repr(t) for t in TIE_ORDERS)}, got {tie_order!r}"
+        )
+
+
+def voc_ap(matched, scores, num_gt: int, tie_order: str = "official") -> float:
     """VOC all-point average precision.
 
-    Predictions are sorted by descending score (stable: ties keep their input order);
+    Predictions are ordered by descending score, equal scores by ``tie_order``
+    (:func:`official_descending_order`: reverse input order; ``"stable"``: input order);
     ``precision_k = TP_k / k``, ``recall_k = TP_k / num_gt``; padded with
     ``(recall 0, precision 0)`` and ``(recall 1, precision 0)``; precision made non-increasing
     from the right; AP = sum over the recall steps of ``(r_k - r_{k-1}) * p_k``.
@@ -238,9 +293,11 @@ def voc_ap(matched, scores, num_gt: int) -> float:
         matched: ``(P,)`` bool, True for a true positive.
         scores: ``(P,)`` confidence scores.
         num_gt: number of ground-truth objects (recall denominator).
+        tie_order: one of :data:`TIE_ORDERS`.
     Returns:
         AP in [0, 1]; NaN when ``num_gt == 0``.
     """
+    _check_tie_order(tie_order)
     matched = np.asarray(matched, dtype=bool).reshape(-1)
     scores = np.asarray(scores, dtype=np.float64).reshape(-1)
     if matched.shape != scores.shape:
@@ -249,7 +306,7 @@ def voc_ap(matched, scores, num_gt: int) -> float:
         raise ValueError(f"num_gt={num_gt} is smaller than the {int(matched.sum())} matches")
     if num_gt == 0:
         return float("nan")
-    order = np.argsort(-scores, kind="stable")
+    order = _descending_order(scores, tie_order)
     tp = np.cumsum(matched[order])
     precision = np.concatenate([[0.0], tp / np.arange(1, len(tp) + 1), [0.0]])
     recall = np.concatenate([[0.0], tp / num_gt, [1.0]])
@@ -258,23 +315,28 @@ def voc_ap(matched, scores, num_gt: int) -> float:
     return float(np.sum((recall[steps] - recall[steps - 1]) * precision[steps]))
 
 
-def _greedy_iou_match(ious: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+def _greedy_iou_match(
+    ious: np.ndarray, threshold: float, tie_order: str = "official"
+) -> tuple[np.ndarray, np.ndarray]:
     """Greedy matching, predictions (rows) already in descending score order.
 
     Each prediction takes the unmatched ground truth of highest IoU if that IoU is strictly above
-    ``threshold``. NaN IoUs never match (as in the official loop, where NaN fails both tests).
+    ``threshold``; among equal IoUs the one first in ``tie_order`` (official: the last in input
+    order, as the official loop over ``argsort(iou)[::-1]``). NaN IoUs never match (in the
+    official loop NaN fails both ``iou < t`` and ``iou > t``).
     Returns ``pred_match (P,)`` and ``gt_match (G,)`` indices, -1 for none.
     """
     num_pred, num_gt = ious.shape
     pred_match = np.full(num_pred, -1, dtype=np.int64)
     gt_match = np.full(num_gt, -1, dtype=np.int64)
     for i in range(num_pred):
-        row = np.where(np.isnan(ious[i]) | (gt_match > -1), -np.inf, ious[i])
-        if num_gt == 0:
-            continue
-        j = int(np.argmax(row))
-        if row[j] > threshold:
-            pred_match[i], gt_match[j] = j, i
+        for j in _descending_order(ious[i], tie_order):
+            if gt_match[j] > -1 or np.isnan(ious[i, j]):
+                continue
+            # The best unmatched candidate: a match or, at or below the threshold, none.
+            if ious[i, j] > threshold:
+                pred_match[i], gt_match[j] = j, i
+            break
     return pred_match, gt_match
 
 
@@ -284,7 +346,8 @@ def _greedy_pose_match(
     """Greedy degree-cm matching, predictions (rows) in descending score order.
 
     Each prediction considers the unmatched ground truths in ascending order of
-    ``rot_err + trans_err`` (NaN sums last) and takes the first whose errors are both within the
+    ``rot_err + trans_err`` (NaN sums last; equal sums in input order, as the official ascending
+    ``argsort`` gives them where it is stable) and takes the first whose errors are both within the
     thresholds (``<=``). A NaN error fails no test (the official behaviour); pass clipped errors
     to avoid NaN.
     """
@@ -413,16 +476,19 @@ def nocs_map(
     pose_iou_threshold: float | None = 0.1,
     legacy_nan_match: bool = False,
     classes: Sequence[str] = NOCS_CATEGORIES,
+    tie_order: str = "official",
 ) -> dict[str, Any]:
     """NOCS 3D-IoU and degree-cm mAP (docs/formats.md 1.7), re-implemented.
 
-    For every image and class: predictions sorted by score; greedy IoU matching (strictly above
+    For every image and class: predictions sorted by descending score (equal scores in
+    reverse input order, :func:`official_descending_order`); greedy IoU matching (strictly above
     each threshold; symmetric classes, and mugs whose ground-truth handle is not visible, take the
     max IoU over 20 rotations of the prediction about its y axis). Pose matching uses only the
     predictions and ground truths matched at ``pose_iou_threshold`` (0.1; ``None``: all), greedy
     by ascending ``deg + cm`` error, a match when both errors are ``<=`` the thresholds; rotation
     errors of symmetric objects are the angle between the y axes. AP is the VOC all-point AP over
-    all images; mAP is the mean over classes that have ground truth.
+    all images (the pooled predictions ordered by score once more, ties as above); mAP is the
+    mean over classes that have ground truth.
 
     Args:
         results: per-image dicts in the official results-pickle layout: ``gt_class_ids (n,)``
@@ -439,9 +505,13 @@ def nocs_map(
         legacy_nan_match: reproduce the official rotation error exactly: no cosine clipping, and a
             NaN error counts as within every threshold. Default False: cosines are clipped.
         classes: class names for ids 1..K.
+        tie_order: ``"official"`` (default: :func:`official_descending_order` for the scores and
+            for a prediction's IoU candidates) or ``"stable"`` (ties in input order, the rule of
+            earlier Glissando versions); anything else is a ``ValueError``.
     Returns:
         ``{"mAP": {name: mean AP}, "per_class": {class: {name: AP}}, "num_gt": {class: n},
         "num_pred": {class: n}, "iou": iou, "legacy_nan_match": bool, "pose_iou_threshold": x,
+        "tie_order": tie_order,
         "classes": [...], "unscored_class_ids": {"gt": {id: count}, "pred": {id: count}}}`` (ids
         outside 1..K, which are not scored); names ``IoU25``, ``IoU50``, ``IoU75``
         (``IoU{100 t:g}``),
@@ -451,6 +521,7 @@ def nocs_map(
     """
     if iou not in ("legacy", "exact"):
         raise ValueError(f"iou must be 'legacy' or 'exact', got {iou!r}")
+    _check_tie_order(tie_order)
     iou_fn = iou_3d_legacy if iou == "legacy" else iou_3d
     iou_list = [float(t) for t in iou_thresholds]
     match_thresholds = list(iou_list)
@@ -480,7 +551,7 @@ def nocs_map(
                 name = classes[c - 1]
                 gi = np.flatnonzero(arr["gt_class_ids"] == c)
                 pi = np.flatnonzero(arr["pred_class_ids"] == c)
-                pi = pi[np.argsort(-arr["pred_scores"][pi], kind="stable")]
+                pi = pi[_descending_order(arr["pred_scores"][pi], tie_order)]
                 num_gt[c] += len(gi)
                 if len(gi) == 0 and len(pi) == 0:
                     continue
@@ -503,7 +574,7 @@ def nocs_map(
                 iou_scores[c].append(scores)
                 matches = {}
                 for t in match_thresholds:
-                    pm, gm = _greedy_iou_match(ious, t)
+                    pm, gm = _greedy_iou_match(ious, t, tie_order)
                     matches[t] = (pm, gm)
                     iou_tp[c][t].append(pm > -1)
 
@@ -546,13 +617,15 @@ def nocs_map(
     for c in range(1, num_classes + 1):
         entry = {}
         for t in iou_list:
-            entry[f"IoU{100 * t:g}"] = voc_ap(_cat(iou_tp[c][t]), _cat(iou_scores[c]), num_gt[c])
+            entry[f"IoU{100 * t:g}"] = voc_ap(
+                _cat(iou_tp[c][t]), _cat(iou_scores[c]), num_gt[c], tie_order
+            )
         for metric, _, _ in pose_names:
             if num_gt[c] > 0 and num_pose_gt[c] == 0:
                 entry[metric] = 0.0  # ground truth exists but none survived the IoU pre-match
             else:
                 entry[metric] = voc_ap(
-                    _cat(pose_tp[c][metric]), _cat(pose_scores[c]), num_pose_gt[c]
+                    _cat(pose_tp[c][metric]), _cat(pose_scores[c]), num_pose_gt[c], tie_order
                 )
         per_class[classes[c - 1]] = entry
     names = list(next(iter(per_class.values())).keys()) if per_class else []
@@ -572,6 +645,7 @@ def nocs_map(
         "iou": iou,
         "legacy_nan_match": bool(legacy_nan_match),
         "pose_iou_threshold": None if pose_iou_threshold is None else float(pose_iou_threshold),
+        "tie_order": tie_order,
         "classes": list(classes),
         "unscored_class_ids": {
             side: {str(k): v for k, v in sorted(counts.items())}
