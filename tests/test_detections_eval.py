@@ -86,6 +86,96 @@ def write_real_test(root: Path):
     return root, truth, masks, detections
 
 
+def write_real_test_with_a_wide_box(root: Path):
+    """:func:`write_real_test`, then in image 0000 bottle 1's mask gets a one-pixel stripe 625 px
+    wide (a box wider than the 600 px of Object-DeformNet's training filter; its pose stays the
+    gts pickle's), its detection is that mask, a fourth detection has an empty mask, and the
+    folder holds a file for an image the split does not have. The detection files hold
+    3 + 1 + 1 + 1 = 6 detections: 5 can be predicted."""
+    from PIL import Image
+
+    root, truth, masks, detections = write_real_test(root)
+    first = sorted(masks)[0]
+    mask_path = root / f"{first}_mask.png"
+    mask = np.array(Image.open(mask_path))
+    assert (mask[470] == 255).all()  # a background row
+    mask[470, 5:630] = 1
+    Image.fromarray(mask).save(mask_path)
+    masks[first] = mask
+    empty = np.zeros(mask.shape, bool)
+    detections[first] = [(mask == 1, BOTTLE, 0.9), *detections[first][1:], (empty, BOTTLE, 0.5)]
+    folder = root / "mrcnn_results/real_test"
+    scene, name = first.split("/")[-2:]
+    for stem, rows in (
+        (f"{scene}_{name}", detections[first]),
+        ("scene_9_0000", [(mask == 1, 1, 1.0)]),
+    ):
+        with open(folder / f"results_test_{stem}.pkl", "wb") as handle:
+            pickle.dump(
+                {
+                    "class_ids": np.array([c for _, c, _ in rows], np.int32),
+                    "rois": np.zeros((len(rows), 4), np.int32),  # unused: crops come from masks
+                    "scores": np.array([s for _, _, s in rows], np.float32),
+                    "masks": np.stack([m for m, _, _ in rows], axis=-1),
+                },
+                handle,
+            )
+    return root, truth, masks, detections
+
+
+@pytest.fixture(scope="module")
+def real_test_wide(tmp_path_factory):
+    return write_real_test_with_a_wide_box(tmp_path_factory.mktemp("real275_wide") / "data")
+
+
+def _nocs_training_config(root: Path):
+    from glissando.train.config import load_config
+
+    return load_config(
+        REPO / "configs" / "nocs.yaml",
+        [
+            f"data.root={root}",
+            "data.num_workers=0",
+            "data.num_points=128",
+            "data.val_split=real_test",
+            "model.preset=tiny",
+        ],
+    )
+
+
+def test_evaluation_keeps_the_images_the_training_filter_drops(real_test_wide):
+    from glissando.evaluation.run import evaluated_objects, evaluation_data_config
+    from glissando.train.config import model_config_from
+    from glissando.train.data import build_dataset
+
+    root, truth, _, _ = real_test_wide
+    config = _nocs_training_config(root)
+    model_config = model_config_from(config["model"])
+    data_cfg = evaluation_data_config({"train": config}, root)
+    # Training (and its validation) drops the whole image with the wide box ...
+    trained_on = build_dataset(data_cfg, "real_test", model_config, training=False)
+    reason = "image with a box wider than 600 or taller than 440 px"
+    assert trained_on.summary()["dropped"] == {reason: 2}
+    assert len(trained_on) == 2
+    # ... evaluation scores every visible object, as the official evaluation does.
+    evaluated = evaluated_objects(
+        data_cfg,
+        "real_test",
+        model_config,
+        occlusion_on="crop",
+        max_samples=None,
+        whole_images=True,
+    )
+    assert len(evaluated) == len(truth) == 4
+    assert evaluated.summary()["dropped"] == {}
+    wide = next(
+        r for r in evaluated.records if r["instance_id"] == 1 and r["image"].endswith("0000")
+    )
+    assert wide["box"][2] - wide["box"][0] > 600
+    sample = evaluated[evaluated.records.index(wide)]  # still cropped and resized
+    assert tuple(sample["image"].shape[1:]) == tuple(model_config.image_size)
+
+
 class _OraclePredictor:
     """Returns the true pose and box of the instance a detected mask covers most, and a pose far
     from every object for a mask on the background (the Predictor's interface)."""
@@ -229,19 +319,7 @@ def test_bad_detection_files_are_named(real_test, tmp_path):
 def _nocs_checkpoint(root: Path, path: Path) -> Path:
     """A randomly initialised tiny model with configs/nocs.yaml's training config (masked crops,
     as the paper), evaluated on real_test."""
-    from glissando.train.config import load_config
-
-    config = load_config(
-        REPO / "configs" / "nocs.yaml",
-        [
-            f"data.root={root}",
-            "data.num_workers=0",
-            "data.num_points=128",
-            "data.val_split=real_test",
-            "model.preset=tiny",
-        ],
-    )
-    return write_untrained_checkpoint(path, config, NOCS_CATEGORIES)
+    return write_untrained_checkpoint(path, _nocs_training_config(root), NOCS_CATEGORIES)
 
 
 @pytest.mark.slow

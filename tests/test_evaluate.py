@@ -170,7 +170,9 @@ def nocs_sample_names(root, split):
     from glissando.data.options import DatasetOptions
     from glissando.data.registry import build_dataset
 
-    return build_dataset("nocs", root, split, DatasetOptions()).sample_names()
+    # Evaluation's objects: every visible one, without the training-only filters.
+    options = DatasetOptions(training_filters=False)
+    return build_dataset("nocs", root, split, options).sample_names()
 
 
 @pytest.mark.slow

@@ -23,11 +23,14 @@ Ground truth, in the project's convention ``x_cam = s R x_nocs + t`` (OpenCV fra
 - Real test: ``gts/real_test/results_real_test_<scene>_<image>.pkl``: ``gt_RTs`` in ascending
   mask instance id after dropping class-0 instances; ``s = cbrt(det(sR))``.
 
-Filtering (``spd_filter=True``, the default, follows Object-DeformNet): drop distractors (class 0)
-and instances absent from the mask silently (they are never targets), drop instances with fewer
-than 64 valid-depth pixels, and drop an image any of whose instance boxes is wider than 600 or
-taller than 440 px. The broken CAMERA val bottle mesh is always skipped. Every skipped instance or
-image whose files are bad (missing, unreadable, empty mask, degenerate alignment, missing mesh
+Distractors (class 0) and instances absent from the mask are never targets (as in the official
+NOCS code; both are counted). Filtering (``spd_filter=True``, the default, follows
+Object-DeformNet's training data): drop instances with fewer than 64 valid-depth pixels, and drop
+an image any of whose instance boxes is wider than 600 or taller than 440 px. These shape
+training data only: evaluation builds its splits with ``spd_filter=False``
+(``DatasetOptions.training_filters``), as the official evaluation scores every visible object.
+The broken CAMERA val bottle mesh is always skipped. Every skipped instance or image whose files
+are bad (missing, unreadable, empty mask, degenerate alignment, missing mesh
 when points are needed) is counted with its reason in ``dataset.summary()``; ``strict=True``
 raises :class:`SampleError` naming the file instead.
 
@@ -345,8 +348,8 @@ class NOCSDataset(Dataset):
 
 
 def build_nocs_dataset(root: Path, split: str, options: DatasetOptions) -> NOCSDataset:
-    """The registry's NOCS builder (:mod:`glissando.data.registry`): every option is honoured;
-    crops are square (``image_size`` must be)."""
+    """The registry's NOCS builder (:mod:`glissando.data.registry`): every option is honoured
+    (``training_filters`` is ``spd_filter``); crops are square (``image_size`` must be)."""
     split_layout(split)
     side = options.square_side("nocs", 128)
     return NOCSDataset(
@@ -361,4 +364,5 @@ def build_nocs_dataset(root: Path, split: str, options: DatasetOptions) -> NOCSD
         occlusion=options.occlusion,
         occlusion_on=options.occlusion_on,
         cache_windows=options.cache_windows,
+        spd_filter=options.training_filters,
     )

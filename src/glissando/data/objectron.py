@@ -411,7 +411,8 @@ def build_objectron_dataset(root: Path, split: str, options: DatasetOptions) -> 
     no_shapes = "Objectron has no CAD shapes (no canonical points)"
     options.refuse(
         "objectron",
-        supported=("image_size", "categories", "occlusion"),
+        # No training-only filters here: either value of training_filters is honoured.
+        supported=("image_size", "categories", "occlusion", "training_filters"),
         why={
             "num_points": no_shapes + "; set data.num_points=null",
             "hierarchy": no_shapes,

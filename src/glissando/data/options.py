@@ -44,6 +44,12 @@ class DatasetOptions:
         hierarchy: ``GlissandoConfig.hierarchy_spec()`` to compute the point hierarchy in the
             DataLoader workers, or None.
         cache_windows: keep each object's decoded pixels in memory (NOCS).
+        training_filters: apply the filters that only shape training data (NOCS: Object-
+            DeformNet's, dropping every image with a box wider than 600 or taller than 440 px
+            and every instance with fewer than 64 valid-depth pixels). Evaluation turns them off:
+            the official NOCS evaluation scores every visible ground-truth object. Pix3D and
+            Objectron have no such filters (what they leave out are bad samples), so either
+            value is honoured there.
     """
 
     image_size: tuple[int, int] | None = None
@@ -55,6 +61,7 @@ class DatasetOptions:
     mask_background: bool = False
     hierarchy: Mapping[str, Any] | None = None
     cache_windows: bool = False
+    training_filters: bool = True
 
     def requested(self) -> dict[str, Any]:
         """The options that differ from their defaults (what the caller asks for)."""
@@ -69,9 +76,11 @@ class DatasetOptions:
         option, its config key and ``why[option]`` (the reason the loader cannot honour it)."""
         for name, value in self.requested().items():
             if name not in supported:
+                # Options set by a command rather than by the config have no key to name.
+                key = f" (config key {CONFIG_KEYS[name]})" if name in CONFIG_KEYS else ""
                 raise UserError(
-                    f"the {dataset} loader cannot honour {name}={value!r} (config key "
-                    f"{CONFIG_KEYS[name]}): {why.get(name, 'not supported by this loader')}"
+                    f"the {dataset} loader cannot honour {name}={value!r}{key}: "
+                    f"{why.get(name, 'not supported by this loader')}"
                 )
 
     def square_side(self, dataset: str, default: int) -> int:

@@ -393,6 +393,7 @@ def build_pix3d_dataset(root: Path, split: str, options: DatasetOptions) -> Pix3
             "occlusion",
             "mask_background",
             "hierarchy",
+            "training_filters",  # none here: what the loader leaves out are bad samples
         ),
         why={
             "augment": "the Pix3D loader has no augmentation; set data.augment=false",

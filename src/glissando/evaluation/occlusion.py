@@ -92,9 +92,10 @@ def occlusion_study(
 
     def build(where: str | None):
         cfg = dict(data_cfg, occlusion=where, occlusion_on=occlusion_on)
-        return build_dataset(cfg, split, model_config, training=False)
+        # The evaluated objects: no training-only filters (glissando.evaluation.run).
+        return build_dataset(cfg, split, model_config, training=False, training_filters=False)
 
-    plain = build_dataset(dict(data_cfg, occlusion=None), split, model_config, training=False)
+    plain = build(None)
     chosen, listed = occlusion_samples(plain, split, occlusion_images, OCCLUSION_SEED)
     info: dict[str, Any] = {
         "images": occlusion_images,

@@ -98,14 +98,16 @@ def evaluated_objects(
     max_samples: int | None,
     whole_images: bool,
 ):
-    """The objects of ``split`` that are evaluated: the split's dataset (the run's validation
-    list, ``data.val_samples``, when ``split`` is its validation split), then up to
+    """The objects of ``split`` that are evaluated: the split's dataset without the loaders'
+    training-only filters (every visible object, as the official NOCS evaluation scores them;
+    :attr:`glissando.data.options.DatasetOptions.training_filters`), restricted to the run's
+    validation list (``data.val_samples``) when ``split`` is its validation split, then up to
     ``max_samples`` of it (whole images with ``whole_images``: the detection protocol)."""
     from glissando.data.registry import subset
     from glissando.train.data import build_dataset, validation_samples
 
     cfg = dict(data_cfg, occlusion=None, occlusion_on=occlusion_on)
-    dataset = build_dataset(cfg, split, model_config, training=False)
+    dataset = build_dataset(cfg, split, model_config, training=False, training_filters=False)
     if split == data_cfg.get("val_split"):
         # The run's validation list (data.val_samples: the ablation protocol's 3 x 200).
         dataset = validation_samples(dataset, cfg)

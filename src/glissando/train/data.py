@@ -35,9 +35,11 @@ def world_size(trainer_cfg: Mapping) -> int:
     return devices * int(trainer_cfg["num_nodes"])
 
 
-def dataset_options(data_cfg: Mapping, model_config, training: bool):
+def dataset_options(data_cfg: Mapping, model_config, training: bool, training_filters: bool = True):
     """The :class:`glissando.data.options.DatasetOptions` that a config's ``data`` section and
     its model ask of the loader, for training (``augment`` and the point hierarchy) or not.
+    ``training_filters`` (:attr:`DatasetOptions.training_filters`): the loaders' filters of
+    training data; on for training and its validation, off for evaluation.
 
     ``num_points`` defaults to the model's for datasets with shapes; the hierarchy is computed in
     workers for training models with a point encoder when ``data.hierarchy_in_workers``.
@@ -61,13 +63,17 @@ def dataset_options(data_cfg: Mapping, model_config, training: bool):
         mask_background=bool(model_config.input_masked),
         hierarchy=hierarchy,
         cache_windows=bool(data_cfg["cache_windows"]),
+        training_filters=bool(training_filters),
     )
 
 
-def build_dataset(data_cfg: Mapping, split: str, model_config, training: bool):
+def build_dataset(
+    data_cfg: Mapping, split: str, model_config, training: bool, training_filters: bool = True
+):
     """The dataset of one split of a config's ``data`` section, through the registry of
-    :mod:`glissando.data.registry` (samples in the schema of docs/internals.md)."""
-    options = dataset_options(data_cfg, model_config, training)
+    :mod:`glissando.data.registry` (samples in the schema of docs/internals.md);
+    ``training_filters`` as in :func:`dataset_options`."""
+    options = dataset_options(data_cfg, model_config, training, training_filters)
     return build_registered_dataset(data_cfg["dataset"], data_cfg["root"], split, options)
 
 
