@@ -290,6 +290,36 @@ def test_json_detection_files_read_as_the_pickles_and_a_missing_file_counts(real
     assert len(by_image[second]["gt_class_ids"]) == 2  # still in the recall denominator
 
 
+def test_each_detection_not_predicted_is_listed_with_its_reason(real_test, tmp_path):
+    root, truth, masks, detections = real_test
+    first, second = sorted(detections)
+    folder = tmp_path / "json"
+    folder.mkdir()
+    for image, extra in ((first, {"category_id": 9}), (second, {"category_id": BOTTLE})):
+        entries = [
+            {"segmentation": rle_encode(m), "category_id": c, "score": s}
+            for m, c, s in detections[image]
+        ]
+        entries.insert(1, {"segmentation": rle_encode(detections[image][0][0]), **extra})
+        scene, name = image.split("/")[-2:]
+        (folder / f"{scene}_{name}.json").write_text(json.dumps(entries))
+    results, counts = _oracle_results(root, truth, masks, folder)
+    scene, name = first.split("/")[-2:]
+    assert counts["not_predicted"] == [
+        {
+            "file": str(folder / f"{scene}_{name}.json"),
+            "image": first,
+            "detection": 1,
+            "reason": "detections with a class id outside 1..6",
+        }
+    ]
+    assert counts["left_out"] == {"detections with a class id outside 1..6": 1}
+    assert counts["files"] == 2 and counts["files_not_evaluated"] == []
+    assert counts["detections"] == 4 + 2
+    assert counts["predicted"] + len(counts["not_predicted"]) == counts["detections"]
+    assert sum(len(r["pred_class_ids"]) for r in results) == counts["predicted"]
+
+
 def test_bad_detection_files_are_named(real_test, tmp_path):
     root, _, masks, _ = real_test
     path = tmp_path / "results_test_scene_1_0000.pkl"
@@ -371,3 +401,51 @@ def test_evaluate_on_detections_matches_nocs_eval(real_test, tmp_path):
     bad_out = tmp_path / "bad"
     assert main([*args, "--out", str(bad_out), "--detections", str(empty)]) == 2
     assert not bad_out.exists()
+
+
+@pytest.mark.slow
+def test_evaluate_on_detections_predicts_every_detection_given(real_test_wide, tmp_path):
+    from glissando.cli import main
+    from glissando.evaluation.detections import NOT_EVALUATED_NO_TRUTH
+
+    root, _, _, detections = real_test_wide
+    checkpoint = _nocs_checkpoint(root, tmp_path / "model.ckpt")
+    out = tmp_path / "eval"
+    quick = ["--train-split", "none", "--no-occlusion", "--no-figures"]
+    args = ["evaluate", str(checkpoint), "--data", str(root), "--split", "real_test", *quick]
+    assert main([*args, "--out", str(out), "--detections"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    # The ground-truth-mask protocol keeps the image with the wide box: all 4 objects.
+    assert metrics["summary"]["objects"] == 4
+    assert metrics["summary"]["dropped"] == {} and metrics["summary"]["problems"] == []
+    section = metrics["detections"]
+    first = sorted(detections)[0]
+    folder = root / "mrcnn_results/real_test"
+    first_file = str(folder / f"results_test_{'_'.join(first.split('/')[-2:])}.pkl")
+    assert section["files"] == 3 and section["images"] == 2
+    assert section["detections"] == 5  # 4 in image 0000's file, 1 in image 0001's
+    assert section["predicted"] == 4  # the wide-box detection included
+    assert section["not_predicted"] == [
+        {
+            "file": first_file,
+            "image": first,
+            "detection": 3,
+            "reason": "detections with an empty mask",
+        }
+    ]
+    assert section["files_not_evaluated"] == [
+        {
+            "file": str(folder / "results_test_scene_9_0000.pkl"),
+            "image": "scene_9_0000",
+            "reason": NOT_EVALUATED_NO_TRUTH,
+        }
+    ]
+    name = first.replace("/", "_")
+    with open(out / "results_detections" / f"results_real_test_{name}.pkl", "rb") as handle:
+        result = pickle.load(handle)
+    assert result["pred_class_ids"].tolist() == [BOTTLE, CAN, BOTTLE]
+    assert len(result["gt_class_ids"]) == 2
+    report = (out / "report.md").read_text()
+    assert "3 detection files (1 of them for images not evaluated" in report
+    assert "2 images evaluated, with 5 detections in their files, 4 predicted" in report
+    assert f"`{first_file}`, {first}, detection 3: detections with an empty mask" in report

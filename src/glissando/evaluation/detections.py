@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -207,14 +207,40 @@ def whole_image_subset(dataset, max_samples: int | None, seed: int):
     return torch.utils.data.Subset(dataset, sorted(chosen))
 
 
+#: Why a detection file is not read: its image is in the split but not evaluated, or has no
+#: ground truth there.
+NOT_EVALUATED_SUBSET = "image not among the evaluated ones (--max-samples or data.val_samples)"
+NOT_EVALUATED_NO_TRUTH = (
+    "no ground-truth object of this image in the split (not in the split, or every object left "
+    "out: summary.dropped and summary.problems)"
+)
+
+
+def _unpredictable(detection: Detection, model_categories, needs_category: bool) -> str | None:
+    """Why ``detection`` cannot be predicted, or None when it can."""
+    if detection.mask is None:
+        return "detections without a mask"
+    if not detection.mask.any():
+        return "detections with an empty mask"
+    if not 1 <= int(detection.category_id) <= len(NOCS_CATEGORIES):
+        return "detections with a class id outside 1..6"
+    if needs_category and NOCS_CATEGORIES[detection.category_id - 1] not in model_categories:
+        return "detections of a class the model takes no input for"
+    return None
+
+
 def detection_results(
     predictor,
     records: Sequence[Mapping[str, Any]],
     images: Mapping[str, tuple[Path, np.ndarray]],
     source: DetectionFolder,
     progress: bool = False,
+    split_images: Collection[str] | None = None,
 ) -> tuple[list[dict], dict[str, Any]]:
     """Predict every detection of the images of ``records`` and pair it with their ground truth.
+
+    Every detection read is predicted (whatever the size of its box: the crop is resized to the
+    model's input) or listed in ``not_predicted`` with the reason.
 
     Args:
         predictor: a :class:`glissando.predict.Predictor` (anything with its ``predict(image, K,
@@ -223,20 +249,27 @@ def detection_results(
             inference.predict_dataset`): the ground truth of each image (every object of the image).
         images: ``{image_id: (colour image path, K (3, 3))}``.
         source: the detections (:func:`open_folder`).
+        split_images: the image ids of the whole split (before ``--max-samples``), to say why a
+            detection file is not read; None: the images of ``records``.
     Returns:
         ``(results, counts)``: one dict per image in the official results-pickle layout
         (:func:`glissando.evaluation.results.image_results`'s keys; one prediction per usable
         detection with the detector's class and score; ``pred_bboxes`` the crop boxes
-        [y1,x1,y2,x2]) and
-        ``{"images", "detections", "predicted", "left_out": {reason: n}, "bad_files": [{"file",
-        "reason"}]}``. An image whose file is missing or bad keeps its ground truth with no
-        prediction (its objects count as missed) and is counted.
+        [y1,x1,y2,x2]) and ``{"images", "files", "detections", "predicted", "left_out":
+        {reason: n}, "not_predicted": [{"file", "image", "detection", "reason"}], "bad_files":
+        [{"file", "reason"}], "files_not_evaluated": [{"file", "image", "reason"}]}``:
+        ``files`` counts the folder's detection files, ``detections`` the detections in the files
+        of the evaluated images (``predicted`` + ``len(not_predicted)``; ``detection`` is the
+        index in its file), ``files_not_evaluated`` the files of other images (not read). An
+        image whose file is missing or bad keeps its ground truth with no prediction (its objects
+        count as missed) and is counted.
     """
     from glissando.predict_inputs import load_image
 
     model_categories = list(getattr(predictor, "categories", []) or [])
     needs_category = bool(getattr(getattr(predictor, "config", None), "category_input", False))
     left_out: Counter = Counter()
+    not_predicted: list[dict[str, Any]] = []
     bad_files: list[dict[str, str]] = []
     results = []
     total = predicted = 0
@@ -257,20 +290,15 @@ def detection_results(
                 left_out["images with a bad detection file (their objects count as missed)"] += 1
         total += len(detections)
         usable = []
-        for detection in detections:
-            if detection.mask is None:
-                left_out["detections without a mask"] += 1
-            elif not detection.mask.any():
-                left_out["detections with an empty mask"] += 1
-            elif not 1 <= int(detection.category_id) <= len(NOCS_CATEGORIES):
-                left_out["detections with a class id outside 1..6"] += 1
-            elif (
-                needs_category
-                and NOCS_CATEGORIES[detection.category_id - 1] not in model_categories
-            ):
-                left_out["detections of a class the model takes no input for"] += 1
-            else:
+        for index, detection in enumerate(detections):
+            reason = _unpredictable(detection, model_categories, needs_category)
+            if reason is None:
                 usable.append(detection)
+                continue
+            left_out[reason] += 1
+            not_predicted.append(
+                {"file": str(path), "image": image_id, "detection": index, "reason": reason}
+            )
         predictions = []
         if usable:
             predictions = predictor.predict(
@@ -302,12 +330,26 @@ def detection_results(
         )
         if progress and (number + 1) % 50 == 0:
             print(f"    detections: {number + 1}/{len(grouped)} images", flush=True)
+    evaluated = {image_key(image_id) for image_id in grouped}
+    in_split = {image_key(i) for i in (grouped if split_images is None else split_images)}
+    files_not_evaluated = [
+        {
+            "file": str(path),
+            "image": key,
+            "reason": NOT_EVALUATED_SUBSET if key in in_split else NOT_EVALUATED_NO_TRUTH,
+        }
+        for key, path in sorted(source.files.items())
+        if key not in evaluated
+    ]
     counts = {
         "images": len(results),
+        "files": len(source.files),
         "detections": total,
         "predicted": predicted,
         "left_out": dict(left_out),
+        "not_predicted": not_predicted,
         "bad_files": bad_files,
+        "files_not_evaluated": files_not_evaluated,
     }
     return results, counts
 
@@ -342,7 +384,8 @@ def detection_section(
                 np.asarray(record["K"], dtype=np.float64),
             )
     predictor = Predictor(model, hparams, device=device, batch_size=batch_size)
-    results, counts = detection_results(predictor, records, images, source)
+    # ``images`` holds every image of the split (the loaders' records, before --max-samples).
+    results, counts = detection_results(predictor, records, images, source, split_images=images)
     folder = "results_detections"
     write_results_pickles(results, out_dir / folder, split)
     return {

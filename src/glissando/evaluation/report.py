@@ -255,18 +255,58 @@ def _pix3d_section(table: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+#: At most this many not-predicted detections and bad files are listed in report.md (all of
+#: them are in metrics.json).
+LISTED_IN_REPORT = 50
+
+
+def _listed(entries: Sequence[Mapping[str, Any]], describe, where: str) -> list[str]:
+    """Markdown bullets for the first :data:`LISTED_IN_REPORT` entries, and where the rest are."""
+    lines = [f"- {describe(entry)}\n" for entry in entries[:LISTED_IN_REPORT]]
+    if len(entries) > LISTED_IN_REPORT:
+        lines.append(
+            f"- ... and {len(entries) - LISTED_IN_REPORT} more in metrics.json ({where})\n"
+        )
+    return lines
+
+
 def _detections_section(section: Mapping[str, Any]) -> list[str]:
     left_out = "; ".join(f"{n} {reason}" for reason, n in section["left_out"].items())
+    not_evaluated = section.get("files_not_evaluated", [])
+    files = f"{section['files']} detection files" if "files" in section else "detection files"
+    if not_evaluated:
+        files += (
+            f" ({len(not_evaluated)} of them for images not evaluated, not read: "
+            "metrics.json detections.files_not_evaluated)"
+        )
     lines = [
         "\n## NOCS mAP, detections (the peers' protocol)\n",
         f"Crops from the masks of the detections in `{section['source']}` "
         f"({section['format']}), each with the detector's class and score; false positives, "
         "missed objects and wrong classes count (matching by 3D IoU as the official code). "
-        f"{section['images']} images, {section['detections']} detections, "
-        f"{section['predicted']} predicted" + (f"; left out: {left_out}" if left_out else "") + ". "
-        f"Per-image results pickles: `{section['results']}/`.\n\n",
-        _map_table(section["nocs_map"]),
+        f"{files}; {section['images']} images evaluated, with {section['detections']} "
+        f"detections in their files, {section['predicted']} predicted"
+        + (f"; left out: {left_out}" if left_out else "")
+        + f". Per-image results pickles: `{section['results']}/`.\n\n",
     ]
+    not_predicted = section.get("not_predicted", [])
+    if not_predicted:
+        lines.append(
+            "Detections not predicted (file, image, detection index in the file: why):\n\n"
+        )
+        lines.extend(
+            _listed(
+                not_predicted,
+                lambda e: f"`{e['file']}`, {e['image']}, detection {e['detection']}: {e['reason']}",
+                "detections.not_predicted",
+            )
+        )
+        lines.append("\n")
+    if section.get("bad_files"):
+        lines.append("Detection files that could not be read (their objects count as missed):\n\n")
+        lines.extend(_listed(section["bad_files"], lambda e: e["reason"], "detections.bad_files"))
+        lines.append("\n")
+    lines.append(_map_table(section["nocs_map"]))
     return lines
 
 
@@ -392,6 +432,17 @@ def write_report(
     if summary.get("dropped"):
         dropped = ", ".join(f"{n} {reason}" for reason, n in summary["dropped"].items())
         lines.append(f"Left out by the loader before evaluation: {dropped}.\n")
+    if summary.get("problems"):
+        lines.append(
+            f"Bad files the loader reported ({len(summary['problems'])}; an object whose files "
+            "are bad is not evaluated):\n\n"
+        )
+        lines.extend(
+            _listed(
+                summary["problems"], lambda e: f"`{e['file']}`: {e['reason']}", "summary.problems"
+            )
+        )
+        lines.append("\n")
     if pix3d:
         lines.extend(_pix3d_section(pix3d))
     lines.append("## Overall (paper Table 3 layout)\n")

@@ -89,6 +89,18 @@ def dropped_samples(dataset) -> dict[str, int]:
     return dict(total)
 
 
+def loader_problems(dataset) -> list[dict[str, str]]:
+    """What the loaders under ``dataset`` reported as bad, one ``{"file", "reason"}`` each (an
+    object whose files are bad is not in the dataset, so it is not evaluated)."""
+    from glissando.data.registry import base_datasets
+
+    return [
+        {"file": str(p["file"]), "reason": str(p["reason"])}
+        for part in base_datasets(dataset)
+        for p in getattr(part, "problems", []) or []
+    ]
+
+
 def evaluated_objects(
     data_cfg: Mapping,
     split: str,
@@ -348,6 +360,7 @@ def evaluate(
         "seconds": time.perf_counter() - start,
         "model_variant": model_variant(model_config),
         "dropped": dropped_samples(dataset),
+        "problems": loader_problems(dataset),
     }
     pix3d_table = None
     if is_pix3d:
