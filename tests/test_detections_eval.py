@@ -86,6 +86,96 @@ def write_real_test(root: Path):
     return root, truth, masks, detections
 
 
+def write_real_test_with_a_wide_box(root: Path):
+    """:func:`write_real_test`, then in image 0000 bottle 1's mask gets a one-pixel stripe 625 px
+    wide (a box wider than the 600 px of Object-DeformNet's training filter; its pose stays the
+    gts pickle's), its detection is that mask, a fourth detection has an empty mask, and the
+    folder holds a file for an image the split does not have. The detection files hold
+    3 + 1 + 1 + 1 = 6 detections: 5 can be predicted."""
+    from PIL import Image
+
+    root, truth, masks, detections = write_real_test(root)
+    first = sorted(masks)[0]
+    mask_path = root / f"{first}_mask.png"
+    mask = np.array(Image.open(mask_path))
+    assert (mask[470] == 255).all()  # a background row
+    mask[470, 5:630] = 1
+    Image.fromarray(mask).save(mask_path)
+    masks[first] = mask
+    empty = np.zeros(mask.shape, bool)
+    detections[first] = [(mask == 1, BOTTLE, 0.9), *detections[first][1:], (empty, BOTTLE, 0.5)]
+    folder = root / "mrcnn_results/real_test"
+    scene, name = first.split("/")[-2:]
+    for stem, rows in (
+        (f"{scene}_{name}", detections[first]),
+        ("scene_9_0000", [(mask == 1, 1, 1.0)]),
+    ):
+        with open(folder / f"results_test_{stem}.pkl", "wb") as handle:
+            pickle.dump(
+                {
+                    "class_ids": np.array([c for _, c, _ in rows], np.int32),
+                    "rois": np.zeros((len(rows), 4), np.int32),  # unused: crops come from masks
+                    "scores": np.array([s for _, _, s in rows], np.float32),
+                    "masks": np.stack([m for m, _, _ in rows], axis=-1),
+                },
+                handle,
+            )
+    return root, truth, masks, detections
+
+
+@pytest.fixture(scope="module")
+def real_test_wide(tmp_path_factory):
+    return write_real_test_with_a_wide_box(tmp_path_factory.mktemp("real275_wide") / "data")
+
+
+def _nocs_training_config(root: Path):
+    from glissando.train.config import load_config
+
+    return load_config(
+        REPO / "configs" / "nocs.yaml",
+        [
+            f"data.root={root}",
+            "data.num_workers=0",
+            "data.num_points=128",
+            "data.val_split=real_test",
+            "model.preset=tiny",
+        ],
+    )
+
+
+def test_evaluation_keeps_the_images_the_training_filter_drops(real_test_wide):
+    from glissando.evaluation.run import evaluated_objects, evaluation_data_config
+    from glissando.train.config import model_config_from
+    from glissando.train.data import build_dataset
+
+    root, truth, _, _ = real_test_wide
+    config = _nocs_training_config(root)
+    model_config = model_config_from(config["model"])
+    data_cfg = evaluation_data_config({"train": config}, root)
+    # Training (and its validation) drops the whole image with the wide box ...
+    trained_on = build_dataset(data_cfg, "real_test", model_config, training=False)
+    reason = "image with a box wider than 600 or taller than 440 px"
+    assert trained_on.summary()["dropped"] == {reason: 2}
+    assert len(trained_on) == 2
+    # ... evaluation scores every visible object, as the official evaluation does.
+    evaluated = evaluated_objects(
+        data_cfg,
+        "real_test",
+        model_config,
+        occlusion_on="crop",
+        max_samples=None,
+        whole_images=True,
+    )
+    assert len(evaluated) == len(truth) == 4
+    assert evaluated.summary()["dropped"] == {}
+    wide = next(
+        r for r in evaluated.records if r["instance_id"] == 1 and r["image"].endswith("0000")
+    )
+    assert wide["box"][2] - wide["box"][0] > 600
+    sample = evaluated[evaluated.records.index(wide)]  # still cropped and resized
+    assert tuple(sample["image"].shape[1:]) == tuple(model_config.image_size)
+
+
 class _OraclePredictor:
     """Returns the true pose and box of the instance a detected mask covers most, and a pose far
     from every object for a mask on the background (the Predictor's interface)."""
@@ -200,6 +290,36 @@ def test_json_detection_files_read_as_the_pickles_and_a_missing_file_counts(real
     assert len(by_image[second]["gt_class_ids"]) == 2  # still in the recall denominator
 
 
+def test_each_detection_not_predicted_is_listed_with_its_reason(real_test, tmp_path):
+    root, truth, masks, detections = real_test
+    first, second = sorted(detections)
+    folder = tmp_path / "json"
+    folder.mkdir()
+    for image, extra in ((first, {"category_id": 9}), (second, {"category_id": BOTTLE})):
+        entries = [
+            {"segmentation": rle_encode(m), "category_id": c, "score": s}
+            for m, c, s in detections[image]
+        ]
+        entries.insert(1, {"segmentation": rle_encode(detections[image][0][0]), **extra})
+        scene, name = image.split("/")[-2:]
+        (folder / f"{scene}_{name}.json").write_text(json.dumps(entries))
+    results, counts = _oracle_results(root, truth, masks, folder)
+    scene, name = first.split("/")[-2:]
+    assert counts["not_predicted"] == [
+        {
+            "file": str(folder / f"{scene}_{name}.json"),
+            "image": first,
+            "detection": 1,
+            "reason": "detections with a class id outside 1..6",
+        }
+    ]
+    assert counts["left_out"] == {"detections with a class id outside 1..6": 1}
+    assert counts["files"] == 2 and counts["files_not_evaluated"] == []
+    assert counts["detections"] == 4 + 2
+    assert counts["predicted"] + len(counts["not_predicted"]) == counts["detections"]
+    assert sum(len(r["pred_class_ids"]) for r in results) == counts["predicted"]
+
+
 def test_bad_detection_files_are_named(real_test, tmp_path):
     root, _, masks, _ = real_test
     path = tmp_path / "results_test_scene_1_0000.pkl"
@@ -229,19 +349,7 @@ def test_bad_detection_files_are_named(real_test, tmp_path):
 def _nocs_checkpoint(root: Path, path: Path) -> Path:
     """A randomly initialised tiny model with configs/nocs.yaml's training config (masked crops,
     as the paper), evaluated on real_test."""
-    from glissando.train.config import load_config
-
-    config = load_config(
-        REPO / "configs" / "nocs.yaml",
-        [
-            f"data.root={root}",
-            "data.num_workers=0",
-            "data.num_points=128",
-            "data.val_split=real_test",
-            "model.preset=tiny",
-        ],
-    )
-    return write_untrained_checkpoint(path, config, NOCS_CATEGORIES)
+    return write_untrained_checkpoint(path, _nocs_training_config(root), NOCS_CATEGORIES)
 
 
 @pytest.mark.slow
@@ -293,3 +401,51 @@ def test_evaluate_on_detections_matches_nocs_eval(real_test, tmp_path):
     bad_out = tmp_path / "bad"
     assert main([*args, "--out", str(bad_out), "--detections", str(empty)]) == 2
     assert not bad_out.exists()
+
+
+@pytest.mark.slow
+def test_evaluate_on_detections_predicts_every_detection_given(real_test_wide, tmp_path):
+    from glissando.cli import main
+    from glissando.evaluation.detections import NOT_EVALUATED_NO_TRUTH
+
+    root, _, _, detections = real_test_wide
+    checkpoint = _nocs_checkpoint(root, tmp_path / "model.ckpt")
+    out = tmp_path / "eval"
+    quick = ["--train-split", "none", "--no-occlusion", "--no-figures"]
+    args = ["evaluate", str(checkpoint), "--data", str(root), "--split", "real_test", *quick]
+    assert main([*args, "--out", str(out), "--detections"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    # The ground-truth-mask protocol keeps the image with the wide box: all 4 objects.
+    assert metrics["summary"]["objects"] == 4
+    assert metrics["summary"]["dropped"] == {} and metrics["summary"]["problems"] == []
+    section = metrics["detections"]
+    first = sorted(detections)[0]
+    folder = root / "mrcnn_results/real_test"
+    first_file = str(folder / f"results_test_{'_'.join(first.split('/')[-2:])}.pkl")
+    assert section["files"] == 3 and section["images"] == 2
+    assert section["detections"] == 5  # 4 in image 0000's file, 1 in image 0001's
+    assert section["predicted"] == 4  # the wide-box detection included
+    assert section["not_predicted"] == [
+        {
+            "file": first_file,
+            "image": first,
+            "detection": 3,
+            "reason": "detections with an empty mask",
+        }
+    ]
+    assert section["files_not_evaluated"] == [
+        {
+            "file": str(folder / "results_test_scene_9_0000.pkl"),
+            "image": "scene_9_0000",
+            "reason": NOT_EVALUATED_NO_TRUTH,
+        }
+    ]
+    name = first.replace("/", "_")
+    with open(out / "results_detections" / f"results_real_test_{name}.pkl", "rb") as handle:
+        result = pickle.load(handle)
+    assert result["pred_class_ids"].tolist() == [BOTTLE, CAN, BOTTLE]
+    assert len(result["gt_class_ids"]) == 2
+    report = (out / "report.md").read_text()
+    assert "3 detection files (1 of them for images not evaluated" in report
+    assert "2 images evaluated, with 5 detections in their files, 4 predicted" in report
+    assert f"`{first_file}`, {first}, detection 3: detections with an empty mask" in report

@@ -89,6 +89,18 @@ def dropped_samples(dataset) -> dict[str, int]:
     return dict(total)
 
 
+def loader_problems(dataset) -> list[dict[str, str]]:
+    """What the loaders under ``dataset`` reported as bad, one ``{"file", "reason"}`` each (an
+    object whose files are bad is not in the dataset, so it is not evaluated)."""
+    from glissando.data.registry import base_datasets
+
+    return [
+        {"file": str(p["file"]), "reason": str(p["reason"])}
+        for part in base_datasets(dataset)
+        for p in getattr(part, "problems", []) or []
+    ]
+
+
 def evaluated_objects(
     data_cfg: Mapping,
     split: str,
@@ -98,14 +110,16 @@ def evaluated_objects(
     max_samples: int | None,
     whole_images: bool,
 ):
-    """The objects of ``split`` that are evaluated: the split's dataset (the run's validation
-    list, ``data.val_samples``, when ``split`` is its validation split), then up to
+    """The objects of ``split`` that are evaluated: the split's dataset without the loaders'
+    training-only filters (every visible object, as the official NOCS evaluation scores them;
+    :attr:`glissando.data.options.DatasetOptions.training_filters`), restricted to the run's
+    validation list (``data.val_samples``) when ``split`` is its validation split, then up to
     ``max_samples`` of it (whole images with ``whole_images``: the detection protocol)."""
     from glissando.data.registry import subset
     from glissando.train.data import build_dataset, validation_samples
 
     cfg = dict(data_cfg, occlusion=None, occlusion_on=occlusion_on)
-    dataset = build_dataset(cfg, split, model_config, training=False)
+    dataset = build_dataset(cfg, split, model_config, training=False, training_filters=False)
     if split == data_cfg.get("val_split"):
         # The run's validation list (data.val_samples: the ablation protocol's 3 x 200).
         dataset = validation_samples(dataset, cfg)
@@ -346,6 +360,7 @@ def evaluate(
         "seconds": time.perf_counter() - start,
         "model_variant": model_variant(model_config),
         "dropped": dropped_samples(dataset),
+        "problems": loader_problems(dataset),
     }
     pix3d_table = None
     if is_pix3d:
