@@ -219,11 +219,14 @@ def test_models_that_take_the_category_export_a_category_input(tmp_path):
     np.testing.assert_allclose(a.points_canonical, b.points_canonical, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("rotation_repr", ["6d", "axis_twist"])
-def test_pose_options_export_camera_frame_poses_equal_to_pytorch(rotation_repr):
-    """The allocentric frame, the 6D / axis-twist heads and the category-mean prior are part of
-    the exported graph: onnxruntime returns the same camera-frame pose as the network."""
-    model = perturbed_tiny_model(rotation_repr=rotation_repr, **POSE_OPTIONS)
+@pytest.mark.parametrize(
+    "rotation_repr, axis_bins", [("6d", 0), ("axis_twist", 0), ("axis_twist", 32)]
+)
+def test_pose_options_export_camera_frame_poses_equal_to_pytorch(rotation_repr, axis_bins):
+    """The allocentric frame, the 6D / axis-twist heads (with a regressed or a classified axis)
+    and the category-mean prior are part of the exported graph: onnxruntime returns the same
+    camera-frame pose as the network."""
+    model = perturbed_tiny_model(rotation_repr=rotation_repr, axis_bins=axis_bins, **POSE_OPTIONS)
     model.set_pose_prior(
         torch.log(torch.linspace(0.1, 0.4, 6)), torch.tensor([[0.02, -0.01, -1.2]]).repeat(6, 1)
     )

@@ -350,8 +350,91 @@ def test_axis_twist_round_trips_every_rotation_and_the_bins_decode_exactly():
         assert bool(((offset >= -0.5) & (offset < 0.5)).all())
         logits = torch.nn.functional.one_hot(index, bins).double() * 4.0
         raw = torch.cat([axis * 3.0, logits, offset[:, None].expand(-1, bins)], dim=1)
-        decoded, _, _ = decode_axis_twist(raw, bins)
-        torch.testing.assert_close(decoded, R)
+        torch.testing.assert_close(decode_axis_twist(raw, bins).rotation, R)
+
+
+# --- the axis as a classification (model.axis_bins) ----------------------------------------------
+
+
+def nearest_axis_bin_naive(axis: torch.Tensor, bins: int) -> torch.Tensor:
+    """Loop twin of `nearest_axis_bin`: the smallest angle, one axis and direction at a time."""
+    from glissando.model.heads import axis_bin_directions
+
+    directions = axis_bin_directions(bins, dtype=torch.float64)
+    out = []
+    for a in axis.double():
+        angles = [math.acos(max(-1.0, min(1.0, float(a @ d)))) for d in directions]
+        out.append(int(np.argmin(angles)))
+    return torch.tensor(out)
+
+
+@pytest.mark.parametrize("bins", [1, 8, 32, 100])
+def test_axis_bin_directions_cover_the_sphere_and_the_nearest_matches_its_twin(bins):
+    from glissando.model.heads import axis_bin_directions, nearest_axis_bin
+
+    directions = axis_bin_directions(bins, dtype=torch.float64)
+    assert directions.shape == (bins, 3)
+    torch.testing.assert_close(directions.norm(dim=1), torch.ones(bins, dtype=torch.float64))
+    assert float(directions[:, 1].max()) < 1.0  # never exactly upside down (+y)
+    axis = torch.nn.functional.normalize(
+        torch.randn(300, 3, generator=torch.Generator().manual_seed(bins), dtype=torch.float64),
+        dim=1,
+    )
+    assert torch.equal(nearest_axis_bin(axis, bins), nearest_axis_bin_naive(axis, bins))
+    if bins >= 32:
+        # Even: no point of the sphere farther than ~30 deg from a direction at 32 bins.
+        cos_nearest = (axis @ directions.T).max(dim=1).values
+        assert math.degrees(math.acos(float(cos_nearest.min()))) < 30.0
+
+
+@pytest.mark.parametrize("axis_bins", [1, 8, 32])
+def test_the_classified_axis_decodes_exactly_from_its_bin_and_residual(axis_bins):
+    from glissando.model.heads import (
+        axis_bin_directions,
+        axis_twist_from_rotation,
+        decode_axis_twist,
+        nearest_axis_bin,
+        twist_bin_targets,
+    )
+
+    bins = 12
+    R = random_rotations(50, seed=21)
+    axis, phi = axis_twist_from_rotation(R)
+    k = nearest_axis_bin(axis, axis_bins)
+    residuals = torch.zeros(50, axis_bins, 3, dtype=torch.float64)
+    residuals[torch.arange(50), k] = axis - axis_bin_directions(axis_bins, dtype=torch.float64)[k]
+    axis_logits = torch.nn.functional.one_hot(k, axis_bins).double() * 3.0
+    index, offset = twist_bin_targets(phi, bins)
+    spin_logits = torch.nn.functional.one_hot(index, bins).double() * 4.0
+    raw = torch.cat(
+        [axis_logits, residuals.flatten(1), spin_logits, offset[:, None].expand(-1, bins)], dim=1
+    )
+    decoded = decode_axis_twist(raw, bins, axis_bins)
+    torch.testing.assert_close(decoded.rotation, R)
+    assert decoded.axis_logits.shape == (50, axis_bins)
+    assert decoded.axis_residuals.shape == (50, axis_bins, 3)
+
+
+def test_the_untrained_axis_classifier_starts_upright_and_is_checked():
+    model = GlissandoNet(
+        demo_like_config(rotation_repr="axis_twist", axis_bins=32, rotation_frame="allocentric")
+    )
+    image = torch.rand(3, 3, 32, 32)
+    K = torch.tensor([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]]).repeat(3, 1, 1)
+    out = model(image, K, category_id=torch.tensor([1, 2, 3]))
+    assert out.axis_logits.shape == (3, 32) and out.axis_residuals.shape == (3, 32, 3)
+    up = out.rotation.detach()[:, :, 1]
+    assert float((up - torch.tensor([0.0, -1.0, 0.0])).abs().max()) < 0.05
+    with pytest.raises(UserError, match="axis_bins classifies the axis of rotation_repr"):
+        demo_like_config(axis_bins=32)
+    with pytest.raises(UserError, match="axis_bins must be 0"):
+        demo_like_config(rotation_repr="axis_twist", axis_bins=-1)
+    assert (
+        GlissandoNet(demo_like_config(rotation_repr="axis_twist"))(
+            image, K, category_id=torch.tensor([1, 2, 3])
+        ).axis_logits
+        is None
+    )
 
 
 def test_the_spin_is_the_rotation_about_the_symmetry_axis():

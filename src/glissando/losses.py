@@ -237,16 +237,39 @@ def axis_twist_loss(output: Any, R_gt: torch.Tensor, axis_only: torch.Tensor) ->
     (nats) and the L1 error of the true bin's offset (bins). The spin target is read in the
     head's frame (``output.head_to_camera``, the viewing ray's rotation for allocentric heads),
     about the true axis (`glissando.model.heads.axis_twist_from_rotation`).
+
+    With the axis classifier (``output.axis_logits``, ``model.axis_bins > 0``) the axis term is
+    the cross-entropy towards the direction nearest the true axis (head frame) plus the chord
+    between the true axis and that direction's refined axis (its own residual): each direction
+    learns its residual from the objects it owns, as the spin bins learn their offsets.
     """
-    from glissando.model.heads import axis_twist_from_rotation, twist_bin_targets
+    from glissando.model.heads import (
+        axis_bin_directions,
+        axis_twist_from_rotation,
+        nearest_axis_bin,
+        refined_axis,
+        twist_bin_targets,
+    )
 
     R_pred = output.rotation.float()
-    axis_chord = torch.sqrt((R_pred[:, :, 1] - R_gt[:, :, 1]).pow(2).sum(dim=-1) + 1e-12)
     logits = output.twist_logits.float()
     offsets = output.twist_offsets.float()
     R_head = R_gt
     if output.head_to_camera is not None:
         R_head = output.head_to_camera.float().transpose(1, 2) @ R_gt
+    axis_logits = getattr(output, "axis_logits", None)
+    if axis_logits is None:
+        axis_chord = torch.sqrt((R_pred[:, :, 1] - R_gt[:, :, 1]).pow(2).sum(dim=-1) + 1e-12)
+    else:
+        axis_logits = axis_logits.float()
+        axis_gt = R_head[:, :, 1]
+        target = nearest_axis_bin(axis_gt, axis_logits.shape[1])
+        directions = axis_bin_directions(axis_logits.shape[1], axis_gt.device, axis_gt.dtype)
+        axis_hat = refined_axis(directions, output.axis_residuals.float(), target)
+        axis_chord = torch.sqrt((axis_hat - axis_gt).pow(2).sum(dim=-1) + 1e-12)
+        axis_chord = axis_chord + torch.nn.functional.cross_entropy(
+            axis_logits, target, reduction="none"
+        )
     _, phi = axis_twist_from_rotation(R_head)
     index, offset = twist_bin_targets(phi, logits.shape[1])
     spin = torch.nn.functional.cross_entropy(logits, index, reduction="none")

@@ -158,6 +158,10 @@ class GlissandoConfig:
     # with an offset each (glissando.model.heads; trained with loss.rotation_loss=axes).
     rotation_repr: str = "quaternion"
     twist_bins: int = 12
+    # rotation_repr="axis_twist": 0 regresses the axis as a unit vector; M > 0 classifies it
+    # over M directions spread on the sphere, each with a residual (glissando.model.heads), so
+    # that a rare axis (lying bottles and cans) is a class of its own.
+    axis_bins: int = 0
     # "camera": the head predicts the camera-frame rotation (the paper); "allocentric": the
     # rotation relative to the viewing ray through the crop centre, which is what a crop shows;
     # the network converts it to the camera frame itself, so every output is camera-frame.
@@ -297,6 +301,18 @@ class GlissandoConfig:
                 f"got {self.rotation_repr!r}"
             )
         _check_positive("twist_bins", self.twist_bins)
+        if not isinstance(self.axis_bins, int) or isinstance(self.axis_bins, bool):
+            raise UserError(f"GlissandoConfig.axis_bins must be an integer, got {self.axis_bins!r}")
+        if self.axis_bins < 0 or self.axis_bins > 4096:
+            raise UserError(
+                f"GlissandoConfig.axis_bins must be 0 (regress the axis) or 1..4096 directions, "
+                f"got {self.axis_bins}"
+            )
+        if self.axis_bins and self.rotation_repr != "axis_twist":
+            raise UserError(
+                "GlissandoConfig.axis_bins classifies the axis of rotation_repr='axis_twist' "
+                f"only, got rotation_repr={self.rotation_repr!r} (set axis_bins to 0)"
+            )
         if self.image_pose_source not in IMAGE_POSE_SOURCES:
             raise UserError(
                 f"GlissandoConfig.image_pose_source must be one of {IMAGE_POSE_SOURCES}, "

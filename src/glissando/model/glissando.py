@@ -64,7 +64,9 @@ class GlissandoOutput(NamedTuple):
     - ``twist_logits, twist_offsets (B, twist_bins)``: the spin classifier of
       ``rotation_repr="axis_twist"`` (else None) and ``head_to_camera (B, 3, 3)``, the rotation
       from the head's frame to the camera's (the viewing ray's with ``rotation_frame=
-      "allocentric"``, else None: the identity); the loss reads the spin's target through it.
+      "allocentric"``, else None: the identity); the loss reads the spin's target through it;
+    - ``axis_logits (B, axis_bins)``, ``axis_residuals (B, axis_bins, 3)``: the axis classifier
+      of ``axis_bins > 0`` (head frame; `glissando.model.heads.axis_bin_directions`), else None.
     """
 
     points: torch.Tensor
@@ -78,6 +80,8 @@ class GlissandoOutput(NamedTuple):
     twist_logits: torch.Tensor | None = None
     twist_offsets: torch.Tensor | None = None
     head_to_camera: torch.Tensor | None = None
+    axis_logits: torch.Tensor | None = None
+    axis_residuals: torch.Tensor | None = None
 
 
 def predicted_category_ids(category_logits: torch.Tensor) -> torch.Tensor:
@@ -173,6 +177,7 @@ class GlissandoNet(nn.Module):
                 rotation_repr=config.rotation_repr,
                 residual_translation=config.pose_prior,
                 twist_bins=config.twist_bins,
+                axis_bins=config.axis_bins,
             )
         self.scale_head: ScaleHead | None = None
         if config.scale_head:
@@ -456,7 +461,7 @@ class GlissandoNet(nn.Module):
             raw_rotation = image.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(b, 4)
             t_params = image.new_tensor([0.0, 0.0, math.log(cfg.init_depth_ratio)])
             t_params = t_params.expand(b, 3)
-        twist_logits = twist_offsets = head_to_camera = None
+        twist_logits = twist_offsets = head_to_camera = axis_logits = axis_residuals = None
         if self.pose_heads is None or cfg.rotation_repr == "quaternion":
             quaternion = normalize_quaternion(raw_rotation)
             rotation_pred = quaternion_to_matrix(quaternion)
@@ -464,9 +469,9 @@ class GlissandoNet(nn.Module):
             if cfg.rotation_repr == "6d":
                 rotation_pred = rotation_from_6d(raw_rotation)
             else:
-                rotation_pred, twist_logits, twist_offsets = decode_axis_twist(
-                    raw_rotation, cfg.twist_bins
-                )
+                decoded = decode_axis_twist(raw_rotation, cfg.twist_bins, cfg.axis_bins)
+                rotation_pred, twist_logits, twist_offsets = decoded[:3]
+                axis_logits, axis_residuals = decoded.axis_logits, decoded.axis_residuals
             quaternion = matrix_to_quaternion(rotation_pred)
         if cfg.rotation_frame == "allocentric":
             # Head rotation is relative to the crop centre's viewing ray: R_camera = R_ray R.
@@ -500,6 +505,8 @@ class GlissandoNet(nn.Module):
             twist_logits=twist_logits,
             twist_offsets=twist_offsets,
             head_to_camera=head_to_camera,
+            axis_logits=axis_logits,
+            axis_residuals=axis_residuals,
         )
 
     # ------------------------------------------------------------------------------------------

@@ -37,6 +37,11 @@ Rotation (``GlissandoConfig.rotation_repr``, ``rotation_frame``; docs/model.md):
   classification: a multimodal guess picks a mode instead of averaging the modes into a wrong
   rotation, and the symmetric objects' loss simply leaves the spin out
   (`glissando.losses`).
+  With ``axis_bins = M > 0`` the axis is a classification too: ``M`` logits over fixed
+  directions spread evenly on the sphere (`axis_bin_directions`) and, per direction, a 3-vector
+  residual; the axis is ``normalize(d_k + r_k)`` for the most likely ``k``: a coarse class,
+  then a local correction, as for the spin, so that a rare axis (a lying bottle among upright
+  ones) is a class of its own rather than a pull on one shared regression.
 - ``"camera"`` (egocentric, the paper): the head's rotation is canonical -> camera.
   ``"allocentric"``: the head's rotation is relative to the viewing ray through the crop
   centre: ``R_camera = R_ray R_head`` with ``R_ray`` the smallest rotation taking the camera's
@@ -50,6 +55,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -77,12 +83,54 @@ ROTATION_BIAS = {
 }
 
 
-def rotation_bias(rotation_repr: str, twist_bins: int) -> tuple[float, ...]:
+def rotation_bias(rotation_repr: str, twist_bins: int, axis_bins: int = 0) -> tuple[float, ...]:
     """The rotation head's output bias: the identity rotation, or for ``"axis_twist"`` the
-    upright axis (-y) with uniform bin logits and zero offsets."""
+    upright axis (-y) with uniform spin-bin logits and zero offsets. With ``axis_bins`` the
+    direction nearest -y has logit 1 (the others 0) and the residual that makes it exactly -y
+    (the others 0), so the untrained head predicts upright objects as without bins."""
     if rotation_repr == "axis_twist":
-        return (0.0, -1.0, 0.0) + (0.0,) * (2 * twist_bins)
+        axis: tuple[float, ...] = (0.0, -1.0, 0.0)
+        if axis_bins:
+            up = torch.tensor([[0.0, -1.0, 0.0]], dtype=torch.float64)
+            k = int(nearest_axis_bin(up, axis_bins)[0])
+            logits = torch.zeros(axis_bins, dtype=torch.float64)
+            logits[k] = 1.0
+            residuals = torch.zeros(axis_bins, 3, dtype=torch.float64)
+            residuals[k] = up[0] - axis_bin_directions(axis_bins, dtype=torch.float64)[k]
+            axis = tuple(logits.tolist()) + tuple(residuals.flatten().tolist())
+        return axis + (0.0,) * (2 * twist_bins)
     return ROTATION_BIAS[rotation_repr]
+
+
+def axis_bin_directions(
+    bins: int, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """``(bins, 3)`` unit vectors spread evenly over the sphere: a Fibonacci lattice about the
+    camera's y axis (``y_i = 1 - (2 i + 1) / bins``, azimuth ``i`` times the golden angle).
+    Deterministic, so it is computed where needed instead of stored. No direction is exactly
+    ``+y`` (upside down), where the axis's rotation `_smallest_rotation_from_up` is singular."""
+    i = torch.arange(bins, device=device, dtype=torch.float64)
+    height = 1.0 - (2.0 * i + 1.0) / bins
+    radius = torch.sqrt((1.0 - height * height).clamp_min(0.0))
+    azimuth = i * (math.pi * (3.0 - math.sqrt(5.0)))
+    directions = torch.stack([radius * torch.cos(azimuth), height, radius * torch.sin(azimuth)], 1)
+    return directions.to(dtype)
+
+
+def nearest_axis_bin(axis: torch.Tensor, bins: int) -> torch.Tensor:
+    """Index ``(B,)`` int64 of the `axis_bin_directions` nearest to each unit ``axis (B, 3)``."""
+    directions = axis_bin_directions(bins, axis.device, axis.dtype)
+    return (axis @ directions.T).argmax(dim=-1)
+
+
+def refined_axis(
+    directions: torch.Tensor, residuals: torch.Tensor, index: torch.Tensor
+) -> torch.Tensor:
+    """``normalize(d_k + r_k)`` for ``index k (B,)``: ``directions (M, 3)``, ``residuals (B, M,
+    3)`` -> ``(B, 3)`` unit vectors."""
+    pick = index.view(-1, 1, 1).expand(-1, 1, 3)
+    axis = directions[index] + residuals.gather(1, pick).squeeze(1)
+    return axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-8)
 
 
 def _init_output(layer: nn.Linear, bias: Sequence[float], zero: bool = False) -> None:
@@ -163,16 +211,40 @@ def twist_bin_targets(phi: torch.Tensor, bins: int) -> tuple[torch.Tensor, torch
     return index, position - index - 0.5
 
 
-def decode_axis_twist(raw: torch.Tensor, bins: int):
-    """Raw ``(B, 3 + 2 bins)`` head output -> ``(rotation (B, 3, 3), logits (B, bins), offsets
-    (B, bins))``; the spin is the most likely bin's centre plus its offset."""
-    axis = raw[:, :3]
-    axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-8)
-    logits, offsets = raw[:, 3 : 3 + bins], raw[:, 3 + bins : 3 + 2 * bins]
+class AxisTwist(NamedTuple):
+    """`decode_axis_twist`'s result: ``rotation (B, 3, 3)``; the spin classifier's ``logits``
+    and ``offsets (B, bins)``; with ``axis_bins = M > 0`` the axis classifier's ``axis_logits (B,
+    M)`` and ``axis_residuals (B, M, 3)``, else None."""
+
+    rotation: torch.Tensor
+    logits: torch.Tensor
+    offsets: torch.Tensor
+    axis_logits: torch.Tensor | None = None
+    axis_residuals: torch.Tensor | None = None
+
+
+def decode_axis_twist(raw: torch.Tensor, bins: int, axis_bins: int = 0) -> AxisTwist:
+    """Raw ``(B, 3 + 2 bins)`` head output (``(B, 4 M + 2 bins)`` with ``axis_bins = M``) ->
+    `AxisTwist`: the axis is the regressed vector (or the most likely direction plus its
+    residual), the spin the most likely bin's centre plus its offset."""
+    axis_logits = axis_residuals = None
+    if axis_bins:
+        axis_logits = raw[:, :axis_bins]
+        axis_residuals = raw[:, axis_bins : 4 * axis_bins].reshape(-1, axis_bins, 3)
+        directions = axis_bin_directions(axis_bins, raw.device, raw.dtype)
+        axis = refined_axis(directions, axis_residuals, axis_logits.argmax(dim=-1))
+        start = 4 * axis_bins
+    else:
+        axis = raw[:, :3]
+        axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-8)
+        start = 3
+    logits, offsets = raw[:, start : start + bins], raw[:, start + bins : start + 2 * bins]
     index = logits.argmax(dim=-1, keepdim=True)
     offset = offsets.gather(-1, index).squeeze(-1)
     phi = (index.squeeze(-1).to(raw.dtype) + 0.5 + offset) * (2 * math.pi / bins)
-    return rotation_from_axis_twist(axis, phi), logits, offsets
+    return AxisTwist(
+        rotation_from_axis_twist(axis, phi), logits, offsets, axis_logits, axis_residuals
+    )
 
 
 def quaternion_product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -268,11 +340,12 @@ class PoseHeads(nn.Module):
         rotation_repr: str = "quaternion",
         residual_translation: bool = False,
         twist_bins: int = 12,
+        axis_bins: int = 0,
     ):
         super().__init__()
         self.joint = joint
         # Identity rotation: xyzw quaternion, or the first two columns of I (row-major (3, 2)).
-        self._rotation_bias = rotation_bias(rotation_repr, twist_bins)
+        self._rotation_bias = rotation_bias(rotation_repr, twist_bins, axis_bins)
         self.rotation_width = len(self._rotation_bias)
         # A residual from the category's mean translation parameters starts at exactly zero
         # (weights and bias), so the untrained head predicts the category mean.
@@ -298,8 +371,9 @@ class PoseHeads(nn.Module):
             )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x (B, in_features)`` -> raw rotation ``(B, 4 | 6 | 3 + 2 bins)`` and translation
-        parameters ``(B, 3)`` (residuals from the category mean with ``residual_translation``)."""
+        """``x (B, in_features)`` -> raw rotation ``(B, 4 | 6 | 3 + 2 bins | 4 M + 2 bins)``
+        and translation parameters ``(B, 3)`` (residuals from the category mean with
+        ``residual_translation``)."""
         if self.joint:
             out = self.pose(x)
             return out[:, : self.rotation_width], out[:, self.rotation_width :]
