@@ -425,6 +425,11 @@ def test_the_untrained_axis_classifier_starts_upright_and_is_checked():
     assert out.axis_logits.shape == (3, 32) and out.axis_residuals.shape == (3, 32, 3)
     up = out.rotation.detach()[:, :, 1]
     assert float((up - torch.tensor([0.0, -1.0, 0.0])).abs().max()) < 0.05
+    with torch.device("meta"):  # as the weights loader first builds it, to check the shapes
+        on_meta = GlissandoNet(demo_like_config(rotation_repr="axis_twist", axis_bins=32))
+    assert {k: v.shape for k, v in on_meta.state_dict().items()} == {
+        k: v.shape for k, v in GlissandoNet(on_meta.config).state_dict().items()
+    }
     with pytest.raises(UserError, match="axis_bins classifies the axis of rotation_repr"):
         demo_like_config(axis_bins=32)
     with pytest.raises(UserError, match="axis_bins must be 0"):

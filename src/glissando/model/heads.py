@@ -91,12 +91,15 @@ def rotation_bias(rotation_repr: str, twist_bins: int, axis_bins: int = 0) -> tu
     if rotation_repr == "axis_twist":
         axis: tuple[float, ...] = (0.0, -1.0, 0.0)
         if axis_bins:
-            up = torch.tensor([[0.0, -1.0, 0.0]], dtype=torch.float64)
+            # Plain numbers, computed on the CPU even where the network is being built on the
+            # meta device (the weights loader checks shapes there first).
+            up = torch.tensor([[0.0, -1.0, 0.0]], dtype=torch.float64, device="cpu")
             k = int(nearest_axis_bin(up, axis_bins)[0])
-            logits = torch.zeros(axis_bins, dtype=torch.float64)
+            logits = torch.zeros(axis_bins, dtype=torch.float64, device="cpu")
             logits[k] = 1.0
-            residuals = torch.zeros(axis_bins, 3, dtype=torch.float64)
-            residuals[k] = up[0] - axis_bin_directions(axis_bins, dtype=torch.float64)[k]
+            residuals = torch.zeros(axis_bins, 3, dtype=torch.float64, device="cpu")
+            directions = axis_bin_directions(axis_bins, "cpu", torch.float64)
+            residuals[k] = up[0] - directions[k]
             axis = tuple(logits.tolist()) + tuple(residuals.flatten().tolist())
         return axis + (0.0,) * (2 * twist_bins)
     return ROTATION_BIAS[rotation_repr]
