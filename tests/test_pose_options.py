@@ -415,6 +415,53 @@ def test_the_classified_axis_decodes_exactly_from_its_bin_and_residual(axis_bins
     assert decoded.axis_residuals.shape == (50, axis_bins, 3)
 
 
+def axis_bins_near_naive(axis: torch.Tensor, bins: int) -> torch.Tensor:
+    """Loop twin of `axis_bins_near`: angle by angle, one axis and direction at a time."""
+    from glissando.model.heads import axis_bin_directions
+
+    directions = axis_bin_directions(bins, dtype=torch.float64)
+    spacing = math.sqrt(4 * math.pi / bins)
+    rows = []
+    for a in axis.double():
+        angles = [math.acos(max(-1.0, min(1.0, float(a @ d)))) for d in directions]
+        nearest = int(np.argmin(angles))
+        rows.append([k == nearest or angle <= spacing + 1e-12 for k, angle in enumerate(angles)])
+    return torch.tensor(rows)
+
+
+@pytest.mark.parametrize("bins", [1, 8, 32])
+def test_the_directions_near_an_axis_match_their_twin(bins):
+    from glissando.model.heads import axis_bins_near
+
+    axis = torch.nn.functional.normalize(
+        torch.randn(200, 3, generator=torch.Generator().manual_seed(bins), dtype=torch.float64),
+        dim=1,
+    )
+    near = axis_bins_near(axis, bins)
+    assert torch.equal(near, axis_bins_near_naive(axis, bins))
+    assert bool(near.any(dim=1).all())
+
+
+def test_the_axis_loss_trains_the_residuals_of_the_directions_near_the_axis_only():
+    # Overlapping bins: every direction within one spacing of the true axis learns to point at
+    # it (a neighbour the classifier picks by mistake still gives the axis); the others do not.
+    from glissando.losses import axis_twist_loss
+    from glissando.model.heads import axis_bins_near
+
+    bins, twist = 32, 4
+    R_gt = random_rotations(6, seed=31).float()
+    residuals = torch.zeros(6, bins, 3, requires_grad=True)
+    output = type("Output", (), {})()
+    output.rotation = R_gt.clone()
+    output.twist_logits, output.twist_offsets = torch.zeros(6, twist), torch.zeros(6, twist)
+    output.axis_logits, output.axis_residuals = torch.zeros(6, bins), residuals
+    output.head_to_camera = None
+    axis_twist_loss(output, R_gt, torch.ones(6, dtype=torch.bool)).sum().backward()
+    trained = residuals.grad.abs().sum(dim=-1) > 0
+    assert torch.equal(trained, axis_bins_near(R_gt[:, :, 1], bins))
+    assert int(trained.sum(dim=1).min()) >= 2  # a neighbour besides the nearest, at 32 bins
+
+
 def test_the_untrained_axis_classifier_starts_upright_and_is_checked():
     model = GlissandoNet(
         demo_like_config(rotation_repr="axis_twist", axis_bins=32, rotation_frame="allocentric")

@@ -239,15 +239,18 @@ def axis_twist_loss(output: Any, R_gt: torch.Tensor, axis_only: torch.Tensor) ->
     about the true axis (`glissando.model.heads.axis_twist_from_rotation`).
 
     With the axis classifier (``output.axis_logits``, ``model.axis_bins > 0``) the axis term is
-    the cross-entropy towards the direction nearest the true axis (head frame) plus the chord
-    between the true axis and that direction's refined axis (its own residual): each direction
-    learns its residual from the objects it owns, as the spin bins learn their offsets.
+    the cross-entropy towards the direction nearest the true axis (head frame) plus the mean
+    chord between the true axis and the refined axes (`glissando.model.heads.refined_axis`) of
+    every direction within one lattice spacing of it (`axis_bins_near`; the nearest always):
+    overlapping bins, so that when the classifier picks a neighbour of the right direction (the
+    axes of standing objects spread over several directions with the camera's elevation), that
+    neighbour's residual still points at the axis.
     """
     from glissando.model.heads import (
         axis_bin_directions,
+        axis_bins_near,
         axis_twist_from_rotation,
         nearest_axis_bin,
-        refined_axis,
         twist_bin_targets,
     )
 
@@ -263,10 +266,14 @@ def axis_twist_loss(output: Any, R_gt: torch.Tensor, axis_only: torch.Tensor) ->
     else:
         axis_logits = axis_logits.float()
         axis_gt = R_head[:, :, 1]
-        target = nearest_axis_bin(axis_gt, axis_logits.shape[1])
-        directions = axis_bin_directions(axis_logits.shape[1], axis_gt.device, axis_gt.dtype)
-        axis_hat = refined_axis(directions, output.axis_residuals.float(), target)
-        axis_chord = torch.sqrt((axis_hat - axis_gt).pow(2).sum(dim=-1) + 1e-12)
+        bins = axis_logits.shape[1]
+        target = nearest_axis_bin(axis_gt, bins)
+        directions = axis_bin_directions(bins, axis_gt.device, axis_gt.dtype)
+        refined = directions[None] + output.axis_residuals.float()  # (B, M, 3)
+        refined = refined / torch.linalg.vector_norm(refined, dim=-1, keepdim=True).clamp_min(1e-8)
+        chords = torch.sqrt((refined - axis_gt[:, None]).pow(2).sum(dim=-1) + 1e-12)  # (B, M)
+        near = axis_bins_near(axis_gt, bins).to(chords.dtype)
+        axis_chord = (chords * near).sum(dim=1) / near.sum(dim=1)
         axis_chord = axis_chord + torch.nn.functional.cross_entropy(
             axis_logits, target, reduction="none"
         )

@@ -126,6 +126,17 @@ def nearest_axis_bin(axis: torch.Tensor, bins: int) -> torch.Tensor:
     return (axis @ directions.T).argmax(dim=-1)
 
 
+def axis_bins_near(axis: torch.Tensor, bins: int) -> torch.Tensor:
+    """``(B, bins)`` bool: the `axis_bin_directions` within one lattice spacing
+    (``sqrt(4 pi / bins)`` radians, the side of a direction's share of the sphere) of each unit
+    ``axis (B, 3)``, and always the nearest one."""
+    directions = axis_bin_directions(bins, axis.device, axis.dtype)
+    cosine = axis @ directions.T
+    near = cosine >= math.cos(min(math.sqrt(4.0 * math.pi / bins), math.pi))
+    nearest = torch.nn.functional.one_hot(cosine.argmax(dim=-1), bins).to(torch.bool)
+    return near | nearest
+
+
 def refined_axis(
     directions: torch.Tensor, residuals: torch.Tensor, index: torch.Tensor
 ) -> torch.Tensor:
