@@ -78,6 +78,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "milestones": [],  # epochs at which the lr is multiplied by the matching gamma
         "gammas": [],
         "warmup_steps": 0,  # linear warm-up from lr/100 over this many optimizer steps
+        # adam / adamw as one fused kernel over all parameters (auto: where this torch has it
+        # for the parameters' device) instead of ~6 small ops per parameter tensor.
+        "fused": "auto",
     },
     "trainer": {
         "max_epochs": 10,
@@ -101,6 +104,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "monitor_mode": "min",
         "progress_bar": "auto",  # auto (tqdm on a terminal, else text lines) | tqdm | text | none
         "deterministic": False,
+        # The image batch in channels-last (NHWC) layout, which oneDNN's CPU convolutions run
+        # without reordering (auto: on CPU tensors only; the weights keep their layout).
+        "channels_last": "auto",
     },
 }
 
@@ -329,6 +335,12 @@ def validate_config(config: dict, source: str = "config") -> dict:
         raise UserError(f"{source}: trainer.monitor_mode must be min or max")
     if trainer["progress_bar"] not in ("auto", "tqdm", "text", "none"):
         raise UserError(f"{source}: trainer.progress_bar must be auto, tqdm, text or none")
+    for key, value in (
+        ("optim.fused", optim["fused"]),
+        ("trainer.channels_last", trainer["channels_last"]),
+    ):
+        if not (value == "auto" or isinstance(value, bool)):
+            raise UserError(f"{source}: {key} must be auto, true or false, got {value!r}")
     data = config["data"]
     if not isinstance(data["train_splits"], list) or not data["train_splits"]:
         raise UserError(f"{source}: data.train_splits must be a non-empty list of split names")

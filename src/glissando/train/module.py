@@ -54,6 +54,68 @@ def validation_rotation_errors(R_pred: torch.Tensor, batch: Mapping) -> torch.Te
     return torch.as_tensor(errors, dtype=torch.float32, device=R_pred.device).reshape(-1)
 
 
+def channels_last_for(image: torch.Tensor, setting) -> bool:
+    """Whether ``trainer.channels_last`` (``"auto"``, True or False) puts the image batch
+    ``image (B, 3, H, W)`` in channels-last layout: ``"auto"`` does for CPU tensors, where
+    oneDNN's convolutions take NHWC without reordering (docs/training.md, "CPU step profile");
+    on GPUs the layout is left to the user."""
+    if setting == "auto":
+        return image.device.type == "cpu" and image.dim() == 4
+    return bool(setting) and image.dim() == 4
+
+
+def _torch_at_least(major: int, minor: int) -> bool:
+    return tuple(int(v) for v in torch.__version__.split(".")[:2]) >= (major, minor)
+
+
+#: Device types of torch's fused Adam / AdamW kernels (CPU since torch 2.4; CUDA since 2.0).
+FUSED_OPTIMIZER_DEVICES = ("cpu", "cuda") if _torch_at_least(2, 4) else ("cuda",)
+
+
+def total_grad_norm(grads: list[torch.Tensor]) -> torch.Tensor:
+    """The 2-norm of all of ``grads`` together: one ``torch._foreach_norm`` call (torch >= 2.6's
+    ``get_total_norm``), else a norm per tensor (older torch)."""
+    if hasattr(torch.nn.utils, "get_total_norm"):
+        return torch.nn.utils.get_total_norm(grads, 2.0)
+    return torch.linalg.vector_norm(torch.stack([g.norm(2) for g in grads]), 2)
+
+
+def make_optimizer(params, optim: Mapping) -> torch.optim.Optimizer:
+    """The optimizer of a config's ``optim`` section over ``params``.
+
+    ``optim.fused``: True asks torch's fused Adam / AdamW kernel (one call over every parameter
+    instead of ~6 small ops per tensor; the same update to float rounding) and is an error for
+    parameters it cannot take; ``"auto"`` uses it where every parameter is a floating-point
+    tensor on a device of `FUSED_OPTIMIZER_DEVICES`, else the per-tensor loop; False always
+    loops. SGD ignores it.
+    """
+    from glissando.errors import UserError
+
+    params = list(params)
+    kind = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW, "sgd": torch.optim.SGD}[
+        optim["optimizer"]
+    ]
+    options = {"lr": float(optim["lr"]), "weight_decay": float(optim["weight_decay"])}
+    fused = optim.get("fused", "auto")
+    if kind is torch.optim.SGD or fused is False:
+        return kind(params, **options)
+    # torch checks the devices only at the first step, minutes into a run: checked here.
+    unfit = [
+        f"{p.dtype} on {p.device.type}"
+        for p in params
+        if not p.is_floating_point() or p.device.type not in FUSED_OPTIMIZER_DEVICES
+    ]
+    if unfit:
+        if fused is True:
+            raise UserError(
+                f"optim.fused=true: torch's fused {optim['optimizer']} takes floating-point "
+                f"tensors on {', '.join(FUSED_OPTIMIZER_DEVICES)}, got {unfit[0]} (set "
+                "optim.fused to auto or false)"
+            )
+        return kind(params, **options)
+    return kind(params, fused=True, **options)
+
+
 class NonFiniteLossError(RuntimeError):
     """The training loss became NaN or infinite; the message names the step and every term."""
 
@@ -85,6 +147,11 @@ class GlissandoLightningModule(pl.LightningModule):
 
     # -- steps ----------------------------------------------------------------------------
     def forward(self, batch: Mapping, training: bool):
+        image = batch["image"]
+        setting = self.hparams["train"].get("trainer", {}).get("channels_last", "auto")
+        if channels_last_for(image, setting):
+            # Same values; the convolutions (most of a CPU step) skip their layout reorders.
+            batch = {**batch, "image": image.contiguous(memory_format=torch.channels_last)}
         if training:
             return training_forward(self.model, batch)
         return self.model(
@@ -231,9 +298,10 @@ class GlissandoLightningModule(pl.LightningModule):
         self.check_non_finite_losses()
 
     def on_before_optimizer_step(self, optimizer):
-        norms = [p.grad.detach().norm(2) for p in self.parameters() if p.grad is not None]
-        if norms:
-            total = torch.linalg.vector_norm(torch.stack(norms), 2)
+        grads = [p.grad.detach() for p in self.parameters() if p.grad is not None]
+        if grads:
+            # One foreach call, not a Python-level norm per parameter tensor (~160 per step).
+            total = total_grad_norm(grads)
             self.log("train/grad_norm", total, on_step=True, on_epoch=False)
 
     def validation_step(self, batch, batch_idx):
@@ -267,12 +335,7 @@ class GlissandoLightningModule(pl.LightningModule):
     # -- optimisation ------------------------------------------------------------------
     def configure_optimizers(self):
         optim = self.hparams["train"]["optim"]
-        kind = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW, "sgd": torch.optim.SGD}[
-            optim["optimizer"]
-        ]
-        optimizer = kind(
-            self.parameters(), lr=float(optim["lr"]), weight_decay=float(optim["weight_decay"])
-        )
+        optimizer = make_optimizer(self.parameters(), optim)
         steps_per_epoch = steps_per_epoch_of(self.trainer)
         factor = LrFactor(
             list(optim["milestones"] or []),
