@@ -53,14 +53,61 @@ def test_chamfer_far_from_origin_and_symmetric():
     torch.testing.assert_close(chamfer_distance(x, y), chamfer_distance(y, x))
 
 
-def test_nearest_indices_independent_of_block_size_and_ties_lowest():
+@pytest.mark.parametrize("search", ["topk", "bound"])
+def test_nearest_indices_independent_of_block_size_and_ties_lowest(search):
     x, y = _pair(3, 2, 90, 517, torch.float32)
     ref = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).argmin(dim=2)
     for block in (1, 517, 10_000, 1 << 22):
-        assert torch.equal(nearest_neighbor_indices(x, y, block_elements=block), ref)
+        found = nearest_neighbor_indices(x, y, block_elements=block, search=search)
+        assert torch.equal(found, ref)
     # Exact ties (duplicated targets) resolve to the lowest index, as torch.min does.
     y_dup = torch.cat([y, y], dim=1)
-    assert torch.equal(nearest_neighbor_indices(x, y_dup), ref)
+    assert torch.equal(nearest_neighbor_indices(x, y_dup, search=search), ref)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize(
+    "case", ["uniform", "collapsed", "far", "grid", "demo"], ids=lambda case: case
+)
+def test_bounded_search_finds_the_explicit_nearest_point(case, dtype):
+    # The CPU search (a rounding bound instead of 4 candidates) against the explicit argmin,
+    # where near-ties are common: a cloud collapsed to a point (an untrained decoder), far
+    # from the origin, lattice points (exact ties) and the demo's sizes (32 x 512 points).
+    g = torch.Generator().manual_seed(7)
+    b, n, m = (32, 512, 512) if case == "demo" else (3, 200, 300)
+    x = torch.rand(b, n, 3, generator=g, dtype=torch.float64) - 0.5
+    y = torch.rand(b, m, 3, generator=g, dtype=torch.float64) - 0.5
+    if case == "collapsed":
+        x = 1e-4 * x
+        y = 1e-3 * y
+    elif case == "far":
+        x, y = x + 40.0, y + 40.0
+    elif case == "grid":
+        x, y = (x * 8).round() / 8, (y * 4).round() / 4
+    x, y = x.to(dtype), y.to(dtype)
+    ref = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).argmin(dim=2)
+    assert torch.equal(nearest_neighbor_indices(x, y, search="bound"), ref)
+    assert torch.equal(nearest_neighbor_indices(x, y), ref)  # auto: "bound" on the CPU
+    if case == "demo":  # the demo's Chamfer loss: values and gradients against the full matrix
+        xr, yr = x.clone().requires_grad_(), y.clone().requires_grad_()
+        weights = torch.rand(b, generator=g, dtype=torch.float64).to(dtype)
+        fast = _value_and_grads(chamfer_distance, xr, yr, weights)
+        naive = _value_and_grads(chamfer_distance_naive, xr, yr, weights)
+        for a, c in zip(fast, naive):
+            torch.testing.assert_close(a, c)
+
+
+def test_nearest_search_auto_is_the_bound_on_the_cpu(monkeypatch):
+    from glissando.ops import chamfer
+
+    calls = []
+    real = chamfer._bounded_nearest
+    monkeypatch.setattr(chamfer, "_bounded_nearest", lambda *a: calls.append(1) or real(*a))
+    x, y = _pair(1, 2, 20, 30, torch.float32)
+    nearest_neighbor_indices(x, y)
+    assert calls
+    with pytest.raises(ValueError, match="search must be auto or one of"):
+        nearest_neighbor_indices(x, y, search="fast")
 
 
 def test_chamfer_errors():

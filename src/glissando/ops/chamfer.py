@@ -38,9 +38,19 @@ def _check(x: torch.Tensor, y: torch.Tensor) -> None:
         raise ValueError(f"x and y must have the same dtype, got {x.dtype} and {y.dtype}")
 
 
+#: ``nearest_neighbor_indices(search=...)`` choices besides "auto".
+NEAREST_SEARCHES = ("topk", "bound")
+# Rounding-error bound of the expansion and of the explicit distance, in units of
+# eps * ((|x_c| + max |y_c|)^2 + (|x| + max |y|)^2) (about 4x the worst case of both).
+_BOUND_FACTOR = 64.0
+
+
 @torch.no_grad()
 def nearest_neighbor_indices(
-    x: torch.Tensor, y: torch.Tensor, block_elements: int = _BLOCK_ELEMENTS
+    x: torch.Tensor,
+    y: torch.Tensor,
+    block_elements: int = _BLOCK_ELEMENTS,
+    search: str = "auto",
 ) -> torch.Tensor:
     """Index of the nearest point of ``y`` for every point of ``x``: (B,N,3),(B,M,3) -> (B,N).
 
@@ -50,7 +60,19 @@ def nearest_neighbor_indices(
     ``|y_j|^2 - 2 x_i . y_j`` (its rounding error is far below the gaps between the 4 nearest
     neighbours except in exact-tie cases, which the re-check resolves), then the candidates'
     explicit distances decide. Memory: one (B, rows, M) block at a time, ``block_elements`` total.
+
+    ``search="bound"`` (``"auto"`` for CPU tensors, where ``topk`` was ~40% of the demo's loss
+    time; docs/training.md, "CPU step profile") replaces the 4 candidates by a rounding-error
+    bound: a row whose expansion has one entry within the bound of its minimum takes that
+    entry (every other point is then farther in the explicit distance too); the few rows with
+    several entries in the bound take the explicit minimum over those entries (lowest index
+    among ties). It reads the host once per block (the count of such rows), so ``"auto"``
+    keeps ``"topk"`` for accelerators.
     """
+    if search == "auto":
+        search = "bound" if x.device.type == "cpu" else "topk"
+    if search not in NEAREST_SEARCHES:
+        raise ValueError(f"search must be auto or one of {NEAREST_SEARCHES}, got {search!r}")
     batch, num_x, _ = x.shape
     num_y = y.shape[1]
     num_cand = min(_CANDIDATES, num_y)
@@ -60,11 +82,17 @@ def nearest_neighbor_indices(
     y_centred = y - centroid
     y_sq = (y_centred * y_centred).sum(-1)  # (B, M)
     y_centred_t = y_centred.transpose(1, 2).contiguous()
+    # max |y_c| and max |y| per cloud, for the rounding bound of search="bound".
+    y_radius = (y_sq.amax(1).sqrt(), y.norm(dim=-1).amax(1)) if search == "bound" else None
     out = torch.empty((batch, num_x), dtype=torch.int64, device=x.device)
     rows = max(1, block_elements // max(1, batch * num_y))
     for lo in range(0, num_x, rows):
         xb = x[:, lo : lo + rows]  # (B, r, 3)
-        approx = torch.baddbmm(y_sq[:, None, :], xb - centroid, y_centred_t, alpha=-2.0)
+        xb_centred = xb - centroid
+        approx = torch.baddbmm(y_sq[:, None, :], xb_centred, y_centred_t, alpha=-2.0)
+        if search == "bound":
+            out[:, lo : lo + rows] = _bounded_nearest(xb, xb_centred, y, approx, y_radius)
+            continue
         cand = approx.topk(num_cand, dim=-1, largest=False, sorted=False).indices  # (B, r, c)
         cand = cand.sort(dim=-1).values  # lowest index first, so ties resolve like torch.min
         y_cand = torch.gather(
@@ -76,6 +104,24 @@ def nearest_neighbor_indices(
         best = exact.argmin(dim=-1, keepdim=True)  # first minimum = lowest index among ties
         out[:, lo : lo + rows] = torch.gather(cand, 2, best)[..., 0]
     return out
+
+
+def _bounded_nearest(xb, xb_centred, y, approx, y_radius) -> torch.Tensor:
+    """``nearest_neighbor_indices(search="bound")`` for one block: (B, r) indices into y."""
+    eps = torch.finfo(approx.dtype).eps
+    radius_centred, radius = y_radius
+    scale = (xb_centred.norm(dim=-1) + radius_centred[:, None]) ** 2
+    scale = scale + (xb.norm(dim=-1) + radius[:, None]) ** 2
+    bound = _BOUND_FACTOR * eps * scale  # (B, r)
+    best, index = approx.min(dim=-1)  # (B, r)
+    within = approx <= (best + bound)[..., None]  # (B, r, M)
+    several = within.sum(dim=-1) > 1
+    if bool(several.any()):
+        b, r = several.nonzero(as_tuple=True)
+        exact = ((xb[b, r][:, None, :] - y[b]) ** 2).sum(-1)  # (A, M)
+        exact = exact.masked_fill(~within[b, r], float("inf"))
+        index[b, r] = exact.argmin(dim=-1)  # first minimum = lowest index among ties
+    return index
 
 
 def _gather_points(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
