@@ -116,7 +116,9 @@ CASES: dict[str, Case] = {
     ),
     # --- predict: models and output paths --------------------------------------------------------
     "predict/model-absurd-points": Case(
-        _predict("--box 1 1 5 5", model="{weights_absurd_points}"), 2, r"tensor .* has shape"
+        _predict("--box 1 1 5 5", model="{weights_absurd_points}"),
+        2,
+        r"num_points must be at most 100,000",
     ),
     "predict/model-missing": Case(_predict("--box 1 1 5 5", model="{tmp}/nothing"), 2, r"nothing"),
     "predict/model-random-onnx": Case(

@@ -374,6 +374,8 @@ def test_category_term_is_the_cross_entropy_of_one_based_ids_and_checks_its_inpu
         ("optim.gammas=abc", "optim.gammas must be a list of numbers"),
         ("seed=1000000000000000000000000000000", r"seed must be an integer in 0 \.\. 2\*\*32"),
         ("trainer.max_epochs=-1", "both -1"),
+        ("data.num_points=2000000000", r"data.num_points must be null or at most 100,000"),
+        ("model.num_points=2000000000", r"num_points must be at most 100,000 points"),
     ],
 )
 def test_training_config_values_of_the_wrong_kind_are_user_errors(override, message):
@@ -383,3 +385,18 @@ def test_training_config_values_of_the_wrong_kind_are_user_errors(override, mess
 
     with pytest.raises(UserError, match=message):
         load_config(CONFIGS / "demo.yaml", [override])  # validates the resolved config
+
+
+def test_num_points_bound_admits_the_bound_and_refuses_one_more():
+    """The bound on num_points is the documented one (not lower: 100,000 points builds), and
+    the ground-truth points of data.num_points share it."""
+    from glissando.model import GlissandoConfig
+    from glissando.model.config import MAX_NUM_POINTS
+    from glissando.train.config import load_config
+
+    assert MAX_NUM_POINTS == 100_000
+    assert GlissandoConfig.tiny().replace(num_points=MAX_NUM_POINTS).num_points == MAX_NUM_POINTS
+    with pytest.raises(UserError, match=r"GlissandoConfig.num_points must be at most 100,000"):
+        GlissandoConfig.tiny().replace(num_points=MAX_NUM_POINTS + 1)
+    config = load_config(CONFIGS / "demo.yaml", [f"data.num_points={MAX_NUM_POINTS}"])
+    assert config["data"]["num_points"] == MAX_NUM_POINTS

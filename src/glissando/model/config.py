@@ -35,6 +35,12 @@ ROTATION_FRAMES = ("camera", "allocentric")
 #: ``image_pose_source``: the U-Net map of ``pose_head="image"``.
 IMAGE_POSE_SOURCES = ("bottleneck", "feature1")
 IMAGE_NORMS = ("group", "batch")
+#: Largest ``num_points``: 10x the largest preset (Pix3D, 10,000). The decoder's output layer
+#: holds decoder_fc[-1] x 3N weights, 4.9 GB at the paper's widths for 100,000 points (x4 with
+#: the gradients and Adam's two moments), so this is about the most one GPU trains; 2e9 points
+#: (a typo, or the fuzz sweep) would be a multi-terabyte allocation minutes into a run, and the
+#: value is refused when the config is built instead, from a YAML, --set or a weights file.
+MAX_NUM_POINTS = 100_000
 
 # Number of U-Net encoder (and decoder) groups. Fixed by the architecture: the feature transforms
 # take Feature 1-4 from decoder groups 2-5 and pair them with SA levels 1-4.
@@ -206,6 +212,11 @@ class GlissandoConfig:
                 f"groups), got (H, W) = {self.image_size}"
             )
         _check_positive("num_points", self.num_points)
+        if self.num_points > MAX_NUM_POINTS:
+            raise UserError(
+                f"GlissandoConfig.num_points must be at most {MAX_NUM_POINTS:,} points, got "
+                f"{self.num_points:,}"
+            )
         _check_positive("latent_dim", self.latent_dim)
         _check_positive("unet_base_channels", self.unet_base_channels)
         if self.image_norm not in IMAGE_NORMS:

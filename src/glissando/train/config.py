@@ -330,6 +330,14 @@ def validate_config(config: dict, source: str = "config") -> dict:
     if trainer["progress_bar"] not in ("auto", "tqdm", "text", "none"):
         raise UserError(f"{source}: trainer.progress_bar must be auto, tqdm, text or none")
     data = config["data"]
+    from glissando.model.config import MAX_NUM_POINTS
+
+    # The ground-truth points sampled per object: the model's bound (and its reason) again.
+    if data["num_points"] is not None and data["num_points"] > MAX_NUM_POINTS:
+        raise UserError(
+            f"{source}: data.num_points must be null or at most {MAX_NUM_POINTS:,} points, "
+            f"got {data['num_points']:,}"
+        )
     if not isinstance(data["train_splits"], list) or not data["train_splits"]:
         raise UserError(f"{source}: data.train_splits must be a non-empty list of split names")
     if data["pose_balance"] and not data["shuffle"]:
