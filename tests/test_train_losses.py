@@ -371,20 +371,35 @@ def test_category_term_is_the_cross_entropy_of_one_based_ids_and_checks_its_inpu
     "override, message",
     [
         ("optim.milestones=5", "optim.milestones must be a list of epochs"),
+        ("optim.milestones=[10, abc]", "optim.milestones must be a list of epochs"),
         ("optim.gammas=abc", "optim.gammas must be a list of numbers"),
+        ("optim.gammas={}", "optim.gammas must be a list of numbers"),
         ("seed=1000000000000000000000000000000", r"seed must be an integer in 0 \.\. 2\*\*32"),
         ("trainer.max_epochs=-1", "both -1"),
+        ("optim.lr=true", r"optim.lr must be a number > 0, got True"),
+        ("optim.lr=.inf", r"optim.lr must be a number > 0, got inf"),
+        ("trainer.batch_size=" + "1" + "0" * 30, r"trainer.batch_size must be an integer in 1"),
+        ("trainer.devices=-1.0", r"trainer.devices must be auto, -1 \(every GPU\) or"),
+        ("trainer.devices=-1", r"trainer.devices -1 means every GPU, and this run is on the CPU"),
+        ("trainer.precision=16.0", r"trainer.precision must be one of .*got 16\.0"),
+        ("data.train_splits=[null]", r"data.train_splits must be a non-empty list of split"),
         ("data.num_points=2000000000", r"data.num_points must be null or at most 100,000"),
         ("model.num_points=2000000000", r"num_points must be at most 100,000 points"),
+        ("loss.w_pose=true", r"loss.w_pose must be a finite number >= 0, got True"),
+        ("loss.emd_method=abc", r"loss.emd_method must be one of"),
     ],
 )
 def test_training_config_values_of_the_wrong_kind_are_user_errors(override, message):
-    # Each of these once reached a Python error (len() of an int, a seed numpy cannot take,
-    # int(inf) epochs) instead of a message naming the key.
+    """Each of these once reached a Python error inside training (len() of an int, a seed numpy
+    cannot take, int(inf) epochs, islice() of a 10**30 batch, Lightning's TypeError for -1 CPU
+    devices or "No precision set" for 16.0) or was taken silently (lr true as 1.0, a null
+    training split, a loss weight true as 1, 2e9 points allocated minutes into the run): each
+    is one message naming the file and the key before any work."""
     from glissando.train.config import load_config
 
-    with pytest.raises(UserError, match=message):
+    with pytest.raises(UserError, match=message) as error:
         load_config(CONFIGS / "demo.yaml", [override])  # validates the resolved config
+    assert str(error.value).startswith(f"{CONFIGS / 'demo.yaml'} + --set: "), error.value
 
 
 def test_num_points_bound_admits_the_bound_and_refuses_one_more():

@@ -41,6 +41,7 @@ import torch
 from glissando.categories import rotation_symmetric_tensor
 from glissando.geometry import canonicalize_symmetric_rotation
 from glissando.ops import value_checks_enabled
+from glissando.ops.emd._common import _METHODS as _EMD_METHODS
 
 #: Shape-loss choices of ``LossConfig.shape``.
 SHAPE_LOSSES = ("emd", "chamfer", "sinkhorn", "none")
@@ -48,6 +49,8 @@ SHAPE_LOSSES = ("emd", "chamfer", "sinkhorn", "none")
 #: scale included (``s_hat R_hat x + t_hat`` against ``s R x + t``; the paper's has no scale);
 #: "decoupled" = rotation and translation terms separated (see :func:`decoupled_pose_loss`).
 POSE_FORMS = ("coupled", "decoupled")
+#: ``LossConfig.emd_method`` values: those of :func:`glissando.ops.emd`.
+EMD_METHODS = _EMD_METHODS
 #: ``LossConfig.emd_cpu_path`` values (besides None), as in :func:`glissando.ops.emd`.
 EMD_CPU_PATHS = ("numba", "numpy", "torch")
 #: Symmetry handling choices of ``LossConfig.symmetry``.
@@ -94,6 +97,11 @@ class LossConfig:
             raise ValueError(f"loss.pose_form must be one of {POSE_FORMS}, got {self.pose_form!r}")
         if self.shape not in SHAPE_LOSSES:
             raise ValueError(f"loss.shape must be one of {SHAPE_LOSSES}, got {self.shape!r}")
+        # Checked whatever loss.shape is: a config is often rerun with --set loss.shape=emd.
+        if self.emd_method not in EMD_METHODS:
+            raise ValueError(
+                f"loss.emd_method must be one of {EMD_METHODS}, got {self.emd_method!r}"
+            )
         if self.emd_cpu_path not in (None, *EMD_CPU_PATHS):
             raise ValueError(
                 f"loss.emd_cpu_path must be null or one of {EMD_CPU_PATHS}, got "
@@ -113,7 +121,13 @@ class LossConfig:
             "w_rotation",
         ):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            # Not a bool: true was taken as the weight 1.
+            if (
+                not isinstance(value, (int, float))
+                or isinstance(value, bool)
+                or not math.isfinite(value)
+                or value < 0
+            ):
                 raise ValueError(f"loss.{name} must be a finite number >= 0, got {value!r}")
 
 

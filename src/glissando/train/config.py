@@ -210,6 +210,8 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "data.cache_windows": (lambda v: isinstance(v, bool), "true or false"),
     "data.shuffle": (lambda v: isinstance(v, bool), "true or false"),
     "data.pose_balance": (lambda v: isinstance(v, bool), "true or false"),
+    # A finite number, not a bool (true reached Adam as lr 1.0) nor .inf.
+    "optim.lr": (lambda v: _is_number(v) and v > 0, "a number > 0"),
     "optim.weight_decay": (lambda v: _is_number(v) and v >= 0, "a number >= 0"),
     "optim.warmup_steps": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
     "optim.milestones": (
@@ -220,10 +222,13 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
         lambda v: isinstance(v, list) and all(_is_number(g) and g > 0 for g in v),
         "a list of numbers > 0",
     ),
-    "trainer.batch_size": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
+    # At most 2**31 - 1: a batch holds at most the whole training set, and 10**30 overflowed
+    # the sampler's C integer (islice) once training started.
+    "trainer.batch_size": (lambda v: _is_int(v) and 1 <= v < 2**31, "an integer in 1 .. 2**31 - 1"),
+    # Not ``v in ("auto", -1)``: -1.0 == -1 passed that and reached Lightning as a float.
     "trainer.devices": (
-        lambda v: v in ("auto", -1) or (_is_int(v) and v >= 1),
-        "an integer >= 1",
+        lambda v: v == "auto" or (_is_int(v) and (v >= 1 or v == -1)),
+        "auto, -1 (every GPU) or an integer >= 1",
     ),
     "trainer.num_nodes": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
     "trainer.checkpoint_every_n_steps": (lambda v: _is_int(v) and v >= 1, "an integer >= 1"),
@@ -260,15 +265,25 @@ def check_values(config: dict, source: str = "config") -> None:
             raise UserError(f"{source}: {key} must be {expected}, got {node!r}")
 
 
+def _gpu() -> bool:
+    """Whether Lightning's ``accelerator: auto`` finds a GPU (CUDA or Apple MPS) here."""
+    import torch
+
+    return torch.cuda.is_available() or torch.backends.mps.is_available()
+
+
 def check_trainer_choices(trainer: Mapping, source: str = "config") -> None:
     """Precision, accelerator and strategy: names Lightning knows, on hardware this machine has."""
     from lightning.pytorch.accelerators import AcceleratorRegistry
     from lightning.pytorch.strategies import StrategyRegistry
 
-    if trainer["precision"] not in PRECISIONS:
+    precision = trainer["precision"]
+    # By type as well: 16.0 == 16 passed ``in PRECISIONS`` and Lightning failed on it
+    # ("No precision set").
+    if not any(precision == p and type(precision) is type(p) for p in PRECISIONS):
         raise UserError(
             f"{source}: trainer.precision must be one of "
-            f"{', '.join(str(p) for p in PRECISIONS[:6])}, got {trainer['precision']!r}"
+            f"{', '.join(str(p) for p in PRECISIONS[:6])}, got {precision!r}"
         )
     accelerators = sorted(AcceleratorRegistry.available_accelerators() | {"auto", "gpu"})
     accelerator = trainer["accelerator"]
@@ -281,6 +296,14 @@ def check_trainer_choices(trainer: Mapping, source: str = "config") -> None:
         from glissando.devices import resolve_device
 
         resolve_device("mps" if accelerator == "mps" else "cuda", "trainer.accelerator")
+    if trainer["devices"] == -1 and (
+        accelerator == "cpu" or (accelerator == "auto" and not _gpu())
+    ):
+        # Lightning's -1 is every GPU; on the CPU it raised a TypeError inside Trainer().
+        raise UserError(
+            f"{source}: trainer.devices -1 means every GPU, and this run is on the CPU "
+            f"(trainer.accelerator {accelerator}): give a number of processes >= 1 or auto"
+        )
     strategies = ["auto", *StrategyRegistry.available_strategies()]
     if trainer["strategy"] not in strategies:
         raise UserError(
@@ -306,11 +329,9 @@ def validate_config(config: dict, source: str = "config") -> dict:
         raise UserError(
             f"{source}: optim.optimizer must be adam, adamw or sgd, got {optim['optimizer']!r}"
         )
-    if not (isinstance(optim["lr"], (int, float)) and optim["lr"] > 0):
-        raise UserError(f"{source}: optim.lr must be a number > 0, got {optim['lr']!r}")
     # The scalar and list rules first: the checks below read lengths and orders of them.
     check_values(config, source)
-    milestones, gammas = optim["milestones"] or [], optim["gammas"] or []
+    milestones, gammas = optim["milestones"], optim["gammas"]
     if len(milestones) != len(gammas):
         raise UserError(
             f"{source}: optim.milestones ({milestones}) and optim.gammas ({gammas}) must have "
@@ -338,8 +359,17 @@ def validate_config(config: dict, source: str = "config") -> dict:
             f"{source}: data.num_points must be null or at most {MAX_NUM_POINTS:,} points, "
             f"got {data['num_points']:,}"
         )
-    if not isinstance(data["train_splits"], list) or not data["train_splits"]:
-        raise UserError(f"{source}: data.train_splits must be a non-empty list of split names")
+    # Names only: a null item skipped the known-split check below (null means "no validation"
+    # for val_split, nothing for a training split).
+    if (
+        not isinstance(data["train_splits"], list)
+        or not data["train_splits"]
+        or not all(isinstance(split, str) for split in data["train_splits"])
+    ):
+        raise UserError(
+            f"{source}: data.train_splits must be a non-empty list of split names, "
+            f"got {data['train_splits']!r:.80}"
+        )
     if data["pose_balance"] and not data["shuffle"]:
         raise UserError(
             f"{source}: data.pose_balance draws the training samples at random: it needs "
