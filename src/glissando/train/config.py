@@ -421,9 +421,9 @@ def save_config(config: dict, path: str | Path) -> None:
 
 
 def model_config_from(section: Mapping, source: str = "config"):
-    """``GlissandoConfig`` from a config's ``model`` section: the preset's class method, then
-    ``GlissandoConfig.replace`` with the other keys (which refuses unknown fields and checks
-    values). Errors name ``source``."""
+    """``GlissandoConfig`` from a config's ``model`` section: the preset's fields with the other
+    keys over them, read by ``GlissandoConfig.from_dict`` (which refuses unknown fields, values
+    of another kind than the field's and out-of-range values). Errors name ``source``."""
     from glissando.model import GlissandoConfig
 
     section = dict(section)
@@ -440,6 +440,11 @@ def model_config_from(section: Mapping, source: str = "config"):
             f"(GlissandoConfig fields: {', '.join(sorted(fields))})"
         )
     try:
-        return getattr(GlissandoConfig, preset)().replace(**section)
+        # Through from_dict, not replace: the section is read from a file like a weights
+        # config.json, so it gets the same kind checks (replace took model.point_encoder: abc
+        # as true, and a NaN where a width goes).
+        return GlissandoConfig.from_dict(
+            {**getattr(GlissandoConfig, preset)().to_dict(), **section}
+        )
     except (UserError, TypeError, ValueError) as err:
         raise UserError(f"{source}: model config: {err}") from err
