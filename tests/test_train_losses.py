@@ -383,6 +383,7 @@ def test_category_term_is_the_cross_entropy_of_one_based_ids_and_checks_its_inpu
         ("trainer.devices=-1", r"trainer.devices -1 means every GPU, and this run is on the CPU"),
         ("trainer.precision=16.0", r"trainer.precision must be one of .*got 16\.0"),
         ("data.train_splits=[null]", r"data.train_splits must be a non-empty list of split"),
+        ("data.num_workers=2000000000", r"data.num_workers must be an integer in 0 \.\. 1024"),
         ("data.num_points=2000000000", r"data.num_points must be null or at most 100,000"),
         ("model.num_points=2000000000", r"num_points must be at most 100,000 points"),
         ("model.point_encoder=abc", r"point_encoder must be of the kind of its default"),
@@ -396,8 +397,8 @@ def test_training_config_values_of_the_wrong_kind_are_user_errors(override, mess
     cannot take, int(inf) epochs, islice() of a 10**30 batch, Lightning's TypeError for -1 CPU
     devices or "No precision set" for 16.0) or was taken silently (lr true as 1.0, a null
     training split, a loss weight true as 1, model.point_encoder: abc as true, 2e9 points
-    allocated minutes into the run): each is one message naming the file and the key before
-    any work."""
+    allocated or 2e9 DataLoader workers started minutes into the run): each is one message
+    naming the file and the key before any work."""
     from glissando.train.config import load_config
 
     with pytest.raises(UserError, match=message) as error:

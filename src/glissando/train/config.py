@@ -204,7 +204,9 @@ VALUE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "data.num_points": (lambda v: v is None or (_is_int(v) and v >= 1), "null or an integer >= 1"),
     "data.max_train_samples": (lambda v: v is None or (_is_int(v) and v >= 1), "null or >= 1"),
     "data.max_val_samples": (lambda v: v is None or (_is_int(v) and v >= 1), "null or >= 1"),
-    "data.num_workers": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    # At most 1024: each worker is a process with its own copy of the dataset, and 2e9 would
+    # fork processes until the machine gave out (more than any machine's cores anyway).
+    "data.num_workers": (lambda v: _is_int(v) and 0 <= v <= 1024, "an integer in 0 .. 1024"),
     "data.hierarchy_in_workers": (lambda v: isinstance(v, bool), "true or false"),
     "data.augment": (lambda v: isinstance(v, bool), "true or false"),
     "data.cache_windows": (lambda v: isinstance(v, bool), "true or false"),
