@@ -51,6 +51,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "glissando.predict",
             "glissando.predict_inputs",
             "glissando.predict_io",
+            "glissando.predict_camera",
+            "glissando.predict_masks",
             "glissando.viz",
             "glissando.pages",
         ),
