@@ -6,6 +6,11 @@ parsed arguments and returns an exit code. Command modules import heavy dependen
 renderer) only inside ``func``, so ``glissando --help`` stays fast.
 
 ``python -m glissando.cli ...`` and the ``glissando`` console script are the same program.
+
+Warnings (Python's ``warnings``, from the library or a dependency) reach the user as a command
+line tool gives them: one line each on stderr, ``glissando COMMAND: warning: MESSAGE``, without
+the source file, line or warning class (:func:`show_warning`); a command's ``--quiet`` silences
+them.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import importlib
 import pkgutil
 import re
 import sys
+import warnings
 from collections.abc import Sequence
 
 from glissando import __version__
@@ -70,12 +76,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def warning_line(command: str, message) -> str:
+    """``glissando COMMAND: warning: MESSAGE`` on one line (newlines in ``message`` folded)."""
+    text = " ".join(str(message).split())
+    return f"glissando {command}: warning: {text}"
+
+
+def show_warning(command: str):
+    """A ``warnings.showwarning`` replacement that writes :func:`warning_line` to stderr."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(warning_line(command, message), file=sys.stderr if file is None else file)
+
+    return show
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0 if args.command is None else 2
+    with warnings.catch_warnings():
+        if getattr(args, "quiet", False):
+            warnings.simplefilter("ignore")
+        else:
+            warnings.showwarning = show_warning(args.command)
+        return _run(args, argv)
+
+
+def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+    """The command's exit code: its own, 2 for a ``UserError``, 1 for a bug (trace to a file)."""
     try:
         return int(args.func(args) or 0)
     except UserError as err:
