@@ -127,7 +127,6 @@ def test_run_prediction_writes_what_predict_html_writes(predictor, scene, tmp_pa
         (dict(mask_path=None, box="10 10 5"), "box: expected 4 numbers"),
         (dict(mask_path=None, box="10 10 500 50"), "box is not inside the 160x120 image"),
         (dict(mask_path="wrong_size_mask.png"), "does not match the image size 160x120"),
-        (dict(category=None), "this model takes each object's category as input"),
         (dict(category="teapot"), "give one of"),
         (dict(intrinsics=(-1.0, 100.0, 80.0, 60.0)), "focal lengths must be positive"),
         (dict(max_side=100), "image is 160x120 pixels; this app accepts at most 100"),
@@ -150,6 +149,16 @@ def test_run_prediction_explains_bad_input(predictor, scene, tmp_path, kwargs, m
     with pytest.raises(UserError, match=message):
         run_prediction(predictor, image_path, intrinsics, tmp_path, **arguments)
     assert not any(tmp_path.iterdir())  # nothing half-written
+
+
+def test_run_prediction_without_a_category_uses_the_predicted_one(predictor, scene, tmp_path):
+    """A model with the category head names the objects given without a category (the
+    Predictor's rule), and the results say so."""
+    result = run_prediction(
+        predictor, scene / "scene.png", None, tmp_path, mask_path=scene / "scene_mask.png"
+    )
+    assert {p.category_source for p in result.predictions} == {"predicted"}
+    assert all(p.category in CATEGORIES for p in result.predictions)
 
 
 def test_app_command_binds_loopback_by_default():

@@ -331,7 +331,10 @@ def test_models_trained_on_masked_crops_get_masked_crops(model, image):
     np.testing.assert_allclose(a.t, expected.translation[0].numpy(), atol=1e-6)
     assert not np.allclose(a.points_canonical, b.points_canonical)
     with pytest.warns(UserWarning, match="masked crops"):
-        masked.predict(image, K_FULL, boxes=[[49.5, 29.5, 69.5, 79.5]])
+        (unmasked,) = masked.predict(
+            image, K_FULL, boxes=[[49.5, 29.5, 69.5, 79.5]], box_mask="none"
+        )
+    assert unmasked.mask_source == "none" and unmasked.mask is None
 
 
 def test_models_that_take_the_category_need_one_per_object(image):
@@ -359,8 +362,14 @@ def test_models_that_take_the_category_need_one_per_object(image):
     np.testing.assert_allclose(by_name[0].points_canonical, expected.points[0].numpy(), atol=1e-6)
     (other,) = predictor.predict(image, K_FULL, boxes=boxes[:1], categories=["can"])
     assert not np.allclose(other.points_canonical, by_name[0].points_canonical)
-    with pytest.raises(UserError, match=r"categories\[0\].*category_input"):
-        predictor.predict(image, K_FULL, boxes=boxes)
+    # Without a category the head's most probable one is used, and said so.
+    predicted = predictor.predict(image, K_FULL, boxes=boxes, categories=[None, "bottle"])
+    assert predicted[0].category_source == "predicted"
+    assert 1 / 6 <= predicted[0].category_probability <= 1
+    assert predicted[0].category == CATEGORIES[predicted[0].category_id - 1]
+    assert (predicted[1].category_source, predicted[1].category_probability) == ("given", None)
+    (again,) = predictor.predict(image, K_FULL, boxes=boxes[:1], categories=[predicted[0].category])
+    np.testing.assert_allclose(predicted[0].points_canonical, again.points_canonical, atol=1e-6)
     with pytest.raises(UserError, match=r"categories\[1\]"):
         predictor.predict(image, K_FULL, boxes=boxes, categories=["mug", "teapot"])
     with pytest.raises(UserError, match="category_id"):

@@ -281,8 +281,12 @@ def test_models_that_take_the_category_get_it_from_the_command_line(tmp_path, ca
     np.testing.assert_allclose(clouds["all"][0], clouds["names"][0])
     assert not np.allclose(clouds["all"][1], clouds["names"][1])  # mug vs can template
     capsys.readouterr()
-    assert cli.main([*base, "--out", str(tmp_path / "none")]) == 2
-    assert "category_input" in capsys.readouterr().err
+    # No --category: the model's category head names each object, and the outputs say so.
+    assert cli.main([*base, "--out", str(tmp_path / "none")]) == 0
+    assert "(predicted, p=" in capsys.readouterr().out
+    pose = json.loads((tmp_path / "none" / "scene" / "object_00" / "pose.json").read_text())
+    assert pose["category_source"] == "predicted" and pose["category"] in CATEGORIES
+    assert 0 < pose["category_probability"] <= 1
     flags = ["--category", "mug", "--category", "can", "--category", "bowl"]
     assert cli.main([*base, *flags, "--out", str(tmp_path / "three")]) == 2
     assert "--category: 3 values for 2 objects" in capsys.readouterr().err
@@ -330,7 +334,7 @@ def test_mask_inputs_reach_models_trained_on_masked_crops(tmp_path):
     np.testing.assert_allclose(from_detection, expected[1].points_canonical, atol=1e-5)
     boxes_only = Predictor.from_pretrained(tmp_path / "weights")
     with pytest.warns(UserWarning, match="masked crops"):
-        unmasked = boxes_only.predict(_image(), K, boxes=[expected[1].object_box])
+        unmasked = boxes_only.predict(_image(), K, boxes=[expected[1].object_box], box_mask="none")
     assert not np.allclose(unmasked[0].points_canonical, expected[1].points_canonical, atol=1e-5)
 
 

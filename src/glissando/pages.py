@@ -329,8 +329,9 @@ def _fmt(values, digits: int) -> str:
 
 
 def object_table_html(predictions: Sequence) -> str:
-    """An HTML table, one row per object: category, score, quaternion ``xyzw``, ``t`` (m), scale
-    ``s`` (m, tight-box diagonal), metric size (m, ``s`` times the canonical cloud's extents)."""
+    """An HTML table, one row per object: category (with ``predicted, p = ...`` where the model's
+    category head named it), score, quaternion ``xyzw``, ``t`` (m), scale ``s`` (m, tight-box
+    diagonal), metric size (m, ``s`` times the canonical cloud's extents)."""
     header = (
         "<tr><th>object</th><th>category</th><th>score</th><th>quaternion (x, y, z, w)</th>"
         "<th>t (m)</th><th>s: box diagonal (m)</th><th>size x &times; y &times; z (m)</th>"
@@ -343,6 +344,8 @@ def object_table_html(predictions: Sequence) -> str:
         category = "-" if p.category is None else p.category
         if p.category_id is not None:
             category += f" (id {p.category_id})"
+        if p.category_source == "predicted":
+            category += f", predicted (p = {p.category_probability:.2f})"
         score = "-" if p.score is None else f"{p.score:.3f}"
         rows.append(
             f"<tr><td>{p.index}</td><td>{html.escape(category)}</td><td>{score}</td>"
@@ -382,7 +385,13 @@ def json_script(element_id: str, payload: Any) -> str:
     return f'<script type="application/json" id="{element_id}">{text}</script>'
 
 
-def prediction_page(image, K, predictions: Sequence, title: str = "Glissando prediction") -> str:
+def prediction_page(
+    image,
+    K,
+    predictions: Sequence,
+    title: str = "Glissando prediction",
+    intrinsics_source: str | None = None,
+) -> str:
     """One self-contained HTML page for one image's predictions (see the module docstring).
 
     Args:
@@ -392,6 +401,8 @@ def prediction_page(image, K, predictions: Sequence, title: str = "Glissando pre
         predictions: the image's :class:`glissando.predict.ObjectPrediction` objects (from
             :meth:`glissando.Predictor.predict`).
         title: page title.
+        intrinsics_source: where ``K`` came from, shown beside it (``"given"``, ``"exif: ..."``,
+            ``"guess: ..."``; :class:`glissando.predict_camera.CameraIntrinsics`), or None.
 
     Returns:
         The HTML text. The page embeds plotly's JavaScript and the image, fetches nothing, and
@@ -407,10 +418,11 @@ def prediction_page(image, K, predictions: Sequence, title: str = "Glissando pre
         camera_scene_figure(K, (height, width), predictions), SCENE_DIV_ID, include_js=False
     )
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    source = "" if intrinsics_source is None else f" ({html.escape(intrinsics_source)})"
     body = (
         f"<h1>{html.escape(title)}</h1>"
         f'<p class="note">{width} &times; {height} image, intrinsics fx {fx:.2f}, fy {fy:.2f}, '
-        f"cx {cx:.2f}, cy {cy:.2f} px; {len(predictions)} object(s). Pose "
+        f"cx {cx:.2f}, cy {cy:.2f} px{source}; {len(predictions)} object(s). Pose "
         "<code>x_cam = s R x_can + t</code>, OpenCV camera frame (x right, y down, z forward), "
         "metres; canonical frame NOCS (box centred, diagonal 1). Points are coloured by their "
         "canonical coordinates (x red, y green, z blue); the box is yellow, the object axes "
@@ -426,7 +438,12 @@ def prediction_page(image, K, predictions: Sequence, title: str = "Glissando pre
 
 
 def write_prediction_page(
-    path: str | Path, image, K, predictions: Sequence, title: str = "Glissando prediction"
+    path: str | Path,
+    image,
+    K,
+    predictions: Sequence,
+    title: str = "Glissando prediction",
+    intrinsics_source: str | None = None,
 ) -> Path:
     """Write :func:`prediction_page` to ``path`` (folders created); returns the path.
 
@@ -434,7 +451,7 @@ def write_prediction_page(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = prediction_page(image, K, predictions, title=title)
+    text = prediction_page(image, K, predictions, title=title, intrinsics_source=intrinsics_source)
     partial = path.with_name(path.name + ".partial")
     partial.write_text(text, encoding="utf-8")
     partial.replace(path)

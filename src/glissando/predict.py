@@ -15,6 +15,13 @@ model's ``image_size``), resampled bilinearly to ``image_size`` with zeros outsi
 given its own intrinsics ``K_crop`` (:func:`glissando.geometry.crop_intrinsics`). The inputs'
 checks and the crops are in :mod:`glissando.predict_inputs`; the file formats of the CLI in
 :mod:`glissando.predict_io`.
+
+Two things a photo often lacks are made here from what the model has: the mask of an object given
+by a box, for a model trained on masked crops (``config.input_masked``: GrabCut inside the box,
+:mod:`glissando.predict_masks`), and the category of an object given without one, for a model
+with the auxiliary category head (``config.num_categories > 0``: the head's most probable class).
+Each object's result says where its mask and category came from (``mask_source``,
+``category_source``).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from glissando.predict_inputs import (
     model_crop_box,
 )
 from glissando.predict_io import check_boxes
+from glissando.predict_masks import DEFAULT_BOX_MASK, box_mask, check_box_mask_method
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +56,8 @@ DEFAULT_CROP_MARGIN = 0.1
 #: of the crop's width. Beyond either the network sees an input unlike any it was trained on.
 CROP_MARGIN_RANGE = (-0.5, 3.0)
 BACKENDS = ("torch", "onnxruntime")
+#: The category head's logits among the runners' outputs, ``(B, num_categories)``.
+CATEGORY_LOGITS = "category_logits"
 
 __all__ = ["Predictor", "ObjectPrediction", "load_image", "check_intrinsics", "DEFAULT_CROP_MARGIN"]
 
@@ -73,9 +83,20 @@ class ObjectPrediction:
         object_box: (4,) float64 the object's box before the margin (from the mask or as given).
         K_crop: (3, 3) float64 intrinsics of the crop.
         crop: (h, w, 3) float32 RGB crop in [0, 1] that the network saw (``image_size``).
-        category: category name if known (given, or looked up from ``category_id``), else None.
+        category: category name if known (given, looked up from ``category_id``, or predicted),
+            else None.
         category_id: 1-based category id if known, else None.
         score: detection score if given, else None.
+        category_source: ``"given"`` (by the caller), ``"predicted"`` (the model's category head,
+            for an object given without one) or None (no category).
+        category_probability: the head's probability of the predicted category (in (0, 1]) when
+            ``category_source`` is ``"predicted"``, else None.
+        mask_source: ``"given"`` (a mask was passed), ``"grabcut"`` (made from the box for a model
+            trained on masked crops, :mod:`glissando.predict_masks`) or ``"none"`` (the crop keeps
+            the background: a box for a model trained on unmasked crops, ``box_mask="none"``, or
+            a box where GrabCut found no object).
+        mask: (H, W) bool mask of the object in the full image when ``mask_source`` is
+            ``"given"`` or ``"grabcut"``, else None.
     """
 
     index: int
@@ -92,6 +113,10 @@ class ObjectPrediction:
     category: str | None = None
     category_id: int | None = None
     score: float | None = None
+    category_source: str | None = None
+    category_probability: float | None = None
+    mask_source: str = "none"
+    mask: np.ndarray | None = dataclasses.field(default=None, repr=False)
 
     def pose_dict(self) -> dict[str, Any]:
         """JSON-ready pose (the content of the CLI's ``pose.json``)."""
@@ -99,7 +124,10 @@ class ObjectPrediction:
             "index": self.index,
             "category": self.category,
             "category_id": self.category_id,
+            "category_source": self.category_source,
+            "category_probability": self.category_probability,
             "score": self.score,
+            "mask_source": self.mask_source,
             "R": np.asarray(self.R, dtype=np.float64).tolist(),
             "quaternion": np.asarray(self.quaternion, dtype=np.float64).tolist(),
             "quaternion_order": "xyzw",
@@ -141,18 +169,31 @@ class _TorchRunner:
                 torch.from_numpy(K_crop).to(self.device),
                 category_id=ids,
             )
-        return {
+        arrays = {
             "points": out.points.float().cpu().numpy(),
             "quaternion": out.quaternion.float().cpu().numpy(),
             "rotation": out.rotation.float().cpu().numpy(),
             "translation": out.translation.float().cpu().numpy(),
             "scale": out.scale.float().cpu().numpy(),
         }
+        if out.category_logits is not None:
+            arrays["category_logits"] = out.category_logits.float().cpu().numpy()
+        return arrays
+
+    @property
+    def has_category_logits(self) -> bool:
+        return self.model.category_head is not None
 
 
 class _OnnxRunner:
     def __init__(self, session):
         self.session = session
+        self.output_names = [output.name for output in session.get_outputs()]
+
+    @property
+    def has_category_logits(self) -> bool:
+        # The exported graph has the four outputs of glissando.export, no category logits.
+        return CATEGORY_LOGITS in self.output_names
 
     def __call__(
         self, images: np.ndarray, K_crop: np.ndarray, category_id: np.ndarray | None = None
@@ -165,15 +206,18 @@ class _OnnxRunner:
         feeds = {"image": images, "K_crop": K_crop}
         if category_id is not None:
             feeds[CATEGORY_INPUT] = category_id
-        points, quaternion, translation, scale = self.session.run(None, feeds)
-        rotation = quaternion_to_matrix(torch.from_numpy(quaternion)).numpy()
-        return {
-            "points": points,
-            "quaternion": quaternion,
+        out = dict(zip(self.output_names, self.session.run(None, feeds)))
+        rotation = quaternion_to_matrix(torch.from_numpy(out["quaternion"])).numpy()
+        arrays = {
+            "points": out["points"],
+            "quaternion": out["quaternion"],
             "rotation": rotation.astype(np.float32),
-            "translation": translation,
-            "scale": scale,
+            "translation": out["translation"],
+            "scale": out["scale"],
         }
+        if CATEGORY_LOGITS in out:
+            arrays[CATEGORY_LOGITS] = out[CATEGORY_LOGITS]
+        return arrays
 
 
 # ------------------------------------------------------------------------------------------------
@@ -249,6 +293,13 @@ class Predictor:
                 session = onnx_session(export_onnx(model, meta=self.meta), threads=threads)
             self._run = _OnnxRunner(session)
 
+    @property
+    def predicts_category(self) -> bool:
+        """True when the model's category head (``config.num_categories > 0``) is available
+        through this backend, so that objects given without a category get the predicted one.
+        (An exported ONNX graph holds no head output.)"""
+        return self.config.num_categories > 0 and self._run.has_category_logits
+
     @classmethod
     def from_pretrained(cls, path: str | Path, **kwargs) -> Predictor:
         """Load a weights folder (``model.safetensors`` + ``config.json``), a training checkpoint
@@ -283,7 +334,8 @@ class Predictor:
 
         Returns:
             dict of numpy float32 arrays ``points (B, N, 3)``, ``quaternion (B, 4)`` xyzw,
-            ``rotation (B, 3, 3)``, ``translation (B, 3)`` m, ``scale (B,)`` m.
+            ``rotation (B, 3, 3)``, ``translation (B, 3)`` m, ``scale (B,)`` m, and
+            ``category_logits (B, num_categories)`` where :attr:`predicts_category`.
         """
         crops = np.ascontiguousarray(crops, dtype=np.float32)
         K_crop = np.ascontiguousarray(K_crop, dtype=np.float32)
@@ -341,12 +393,15 @@ class Predictor:
         boxes=None,
         categories: Sequence | None = None,
         scores: Sequence[float] | None = None,
+        box_mask: str = DEFAULT_BOX_MASK,
     ) -> list[ObjectPrediction]:
         """Predict pose, size and canonical shape of every object given by a mask or a box.
 
         Args:
             image: the full image (see :func:`load_image`: path, PIL, numpy, torch).
-            K: its intrinsics, (3, 3) or (fx, fy, cx, cy) in pixels (pixel centres at integers).
+            K: its intrinsics, (3, 3) or (fx, fy, cx, cy) in pixels (pixel centres at integers);
+                for a photo without calibration see :func:`glissando.predict_camera.
+                photo_intrinsics`.
             masks: one (H, W) mask, an (M, H, W) stack, or a list of masks / mask files (nonzero =
                 object); each must match the image size and be non-empty. For a model trained
                 on masked crops (``config.input_masked``) the pixels outside the mask are set to
@@ -356,12 +411,19 @@ class Predictor:
                 whole image is one object (for images that already are object crops).
             categories: per object, a category name, a 1-based id into the model's category list,
                 or None; echoed in the results. The paper's Glissando-Net takes no category; a
-                model with ``config.category_input`` needs one known category per object.
+                model with ``config.category_input`` needs one per object, and an object without
+                one gets the category head's prediction (``category_source="predicted"``) where
+                the model has the head (:attr:`predicts_category`).
             scores: per object detection scores, echoed.
+            box_mask: how a model trained on masked crops gets masks for ``boxes``: ``"grabcut"``
+                (GrabCut inside each box, :mod:`glissando.predict_masks`; the crop is then made
+                around the mask's box, as in training) or ``"none"`` (the crop keeps the
+                background, with a warning). Models trained on unmasked crops never mask.
 
         Returns:
             One :class:`ObjectPrediction` per object, in input order.
         """
+        box_mask = check_box_mask_method(box_mask)
         pixels = load_image(image)
         height, width = pixels.shape[:2]
         K = check_intrinsics(K)
@@ -369,14 +431,22 @@ class Predictor:
             raise UserError("predict: pass masks or boxes, not both")
         from glissando import geometry
 
-        object_masks = None
+        object_masks: list[np.ndarray | None]
         if masks is not None:
-            object_masks = collect_masks(masks, (height, width))
+            object_masks = list(collect_masks(masks, (height, width)))
+            mask_sources = ["given"] * len(object_masks)
             object_boxes = [geometry.mask_box(m) for m in object_masks]
         elif boxes is not None:
             object_boxes = check_boxes(boxes, (height, width))
+            object_masks, mask_sources = self._box_masks(pixels, object_boxes, box_mask)
+            # A mask made from a box sets the crop as a given mask does (its tight box + margin):
+            # the object then fills the crop as in training, however loose the box was drawn.
+            object_boxes = [
+                b if m is None else geometry.mask_box(m) for b, m in zip(object_boxes, object_masks)
+            ]
         else:
             object_boxes = [np.array([-0.5, -0.5, width - 0.5, height - 0.5])]
+            object_masks, mask_sources = [None], ["none"]
         count = len(object_boxes)
         if count == 0:
             return []
@@ -389,36 +459,47 @@ class Predictor:
         crops = np.stack([crop_object(pixels, b, (out_w, out_h)) for b in crop_boxes])
         if self.config.input_masked:
             # The model was trained on crops with a black background (the paper's input).
-            if object_masks is not None:
-                from glissando.data.crops import crop_and_resize_mask
+            from glissando.data.crops import crop_and_resize_mask
 
-                for crop, mask, box in zip(crops, object_masks, crop_boxes):
+            for crop, mask, box in zip(crops, object_masks, crop_boxes):
+                if mask is not None:
                     crop *= crop_and_resize_mask(mask, box, (out_w, out_h))[:, :, None]
-            elif boxes is not None:
-                warnings.warn(
-                    "predict: this model was trained on masked crops (config input_masked); "
-                    "with boxes the background stays in the crop and accuracy drops: pass masks",
-                    stacklevel=2,
-                )
         K_crops = np.stack([geometry.crop_intrinsics(K, b, (out_w, out_h)) for b in crop_boxes])
-        named = [self._category(categories[i] if categories else None, i) for i in range(count)]
+        given = [categories[i] if categories else None for i in range(count)]
+        named = [self._category(value, i) for i, value in enumerate(given)]
+        unnamed = [i for i, value in enumerate(given) if value is None]
+        probabilities: dict[int, float] = {}
+        images = crops.transpose(0, 3, 1, 2)
         category_ids = None
         if self.config.category_input:
+            if unnamed and self.predicts_category:
+                # The head reads only the image, so any id serves for this first pass; the second
+                # pass below then runs with the predicted ids.
+                first = self.run_crops(
+                    images[unnamed], K_crops[unnamed], np.ones(len(unnamed), np.int64)
+                )
+                self._name_predicted(first[CATEGORY_LOGITS], unnamed, named, probabilities)
             for i, (name, category_id) in enumerate(named):
                 if category_id is None:
                     raise UserError(
                         f"categories[{i}]: this model takes each object's category as input "
-                        f"(config category_input); give one of {self.categories} or its "
-                        f"1-based id, got {name!r}"
+                        f"(config category_input){self._no_head_reason()}; give one of "
+                        f"{self.categories} or its 1-based id, got {name!r}"
                     )
             category_ids = np.array([category_id for _, category_id in named], np.int64)
-        outputs = self.run_crops(crops.transpose(0, 3, 1, 2), K_crops, category_ids)
+        outputs = self.run_crops(images, K_crops, category_ids)
+        if unnamed and not self.config.category_input and CATEGORY_LOGITS in outputs:
+            self._name_predicted(outputs[CATEGORY_LOGITS][unnamed], unnamed, named, probabilities)
 
         results = []
         for i in range(count):
             R, t, s = outputs["rotation"][i], outputs["translation"][i], float(outputs["scale"][i])
             points = outputs["points"][i]
             name, category_id = named[i]
+            if i in probabilities:
+                source = "predicted"
+            else:
+                source = "given" if given[i] is not None else None
             results.append(
                 ObjectPrediction(
                     index=i,
@@ -435,6 +516,53 @@ class Predictor:
                     category=name,
                     category_id=category_id,
                     score=None if scores is None or scores[i] is None else float(scores[i]),
+                    category_source=source,
+                    category_probability=probabilities.get(i),
+                    mask_source=mask_sources[i],
+                    mask=object_masks[i],
                 )
             )
         return results
+
+    def _box_masks(
+        self, pixels: np.ndarray, boxes: list[np.ndarray], method: str
+    ) -> tuple[list[np.ndarray | None], list[str]]:
+        """Per box, the mask the crop gets (None: unmasked) and its ``mask_source``."""
+        if not self.config.input_masked:
+            return [None] * len(boxes), ["none"] * len(boxes)
+        if method == "none":
+            warnings.warn(
+                "predict: this model was trained on masked crops (config input_masked) and "
+                "box_mask is 'none': the background stays in the crop and accuracy drops "
+                "(docs/results.md, Masks from boxes)",
+                stacklevel=3,
+            )
+            return [None] * len(boxes), ["none"] * len(boxes)
+        masks: list[np.ndarray | None] = []
+        for i, box in enumerate(boxes):
+            mask = box_mask(pixels, box, method)
+            if mask is None:
+                warnings.warn(
+                    f"boxes[{i}]: {method} found no object in the box; its crop keeps the "
+                    "background (pass a mask)",
+                    stacklevel=3,
+                )
+            masks.append(mask)
+        return masks, [method if m is not None else "none" for m in masks]
+
+    def _name_predicted(self, logits, indices, named, probabilities) -> None:
+        """Fill ``named[i]`` (name, id) and ``probabilities[i]`` for the objects ``indices`` from
+        the head's ``logits (len(indices), C)``: the most probable class and its probability."""
+        logits = np.asarray(logits, dtype=np.float64)
+        shifted = np.exp(logits - logits.max(axis=1, keepdims=True))
+        softmax = shifted / shifted.sum(axis=1, keepdims=True)
+        for row, i in enumerate(indices):
+            k = int(softmax[row].argmax())
+            name = self.categories[k] if k < len(self.categories) else None
+            named[i] = (name, k + 1)
+            probabilities[i] = float(softmax[row, k])
+
+    def _no_head_reason(self) -> str:
+        if self.config.num_categories > 0 and not self.predicts_category:
+            return " and its category head is not in the exported ONNX graph"
+        return ""

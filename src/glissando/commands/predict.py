@@ -1,9 +1,15 @@
 """``glissando predict``: pose, size and shape of the objects in your own images.
 
 Writes, per image ``<stem>`` and object ``k``, ``OUT/<stem>/object_<k>/`` with ``pose.json``,
-``canonical.ply``, ``camera.ply`` and ``overlay.png``, plus ``OUT/<stem>/predictions.json``
-(every object), ``OUT/<stem>/overlay.png`` (all objects) and, with ``--html``,
-``OUT/<stem>/page.html`` (:mod:`glissando.pages`). See docs/inference.md.
+``canonical.ply``, ``camera.ply`` and ``overlay.png`` (and ``mask.png`` where the mask was made
+from the box), plus ``OUT/<stem>/predictions.json`` (every object), ``OUT/<stem>/overlay.png``
+(all objects) and, with ``--html``, ``OUT/<stem>/page.html`` (:mod:`glissando.pages`). See
+docs/inference.md.
+
+A photo needs no more than a box: the intrinsics come from --intrinsics, else the photo's EXIF,
+else a field-of-view guess (:mod:`glissando.predict_camera`); a model trained on masked crops gets
+a GrabCut mask from the box (:mod:`glissando.predict_masks`); an object without --category gets
+the model's predicted category where it has the category head. Each output says which.
 """
 
 from __future__ import annotations
@@ -13,6 +19,8 @@ import sys
 from pathlib import Path
 
 from glissando.errors import UserError, write_crash_report
+from glissando.predict_camera import DEFAULT_FOV_DEG
+from glissando.predict_masks import BOX_MASK_METHODS, DEFAULT_BOX_MASK
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -23,6 +31,12 @@ _mask.png files, or --mask-background) or --detections (COCO-style JSON list of
 {"bbox": [x, y, w, h], "category_id": ..., "segmentation": RLE or mask path}). With --images DIR,
 each image <stem>.<ext> takes its objects from <stem>.json (detections) or <stem>_mask.png beside
 it; images with neither are skipped and counted. One --intrinsics applies to every image.
+
+without --intrinsics each image's come from its EXIF (FocalLengthIn35mmFilm, or FocalLength with
+FocalPlaneXResolution), else from a horizontal field of view of --fov-deg (default 60 degrees):
+metric depth and size scale with the focal length, so give --intrinsics when they are known.
+pose.json names the intrinsics' source (K_source), the mask's (mask_source) and the category's
+(category_source: given or predicted, with category_probability).
 """
 
 
@@ -44,13 +58,21 @@ def register(subparsers) -> None:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--image", type=Path, help="one image file")
     source.add_argument("--images", type=Path, metavar="DIR", help="a folder of images")
-    parser.add_argument(
+    camera = parser.add_mutually_exclusive_group()
+    camera.add_argument(
         "--intrinsics",
         nargs=4,
         type=float,
-        required=True,
         metavar=("FX", "FY", "CX", "CY"),
-        help="camera intrinsics in pixels (pixel centres at integers)",
+        help="camera intrinsics in pixels (pixel centres at integers); default: from the image's "
+        "EXIF, else --fov-deg",
+    )
+    camera.add_argument(
+        "--fov-deg",
+        type=float,
+        metavar="DEG",
+        help=f"horizontal field of view to assume when --intrinsics is not given (overrides the "
+        f"EXIF; default: the EXIF focal length, else {DEFAULT_FOV_DEG:g})",
     )
     objects = parser.add_mutually_exclusive_group()
     objects.add_argument(
@@ -80,7 +102,16 @@ def register(subparsers) -> None:
         action="append",
         metavar="NAME",
         help="category of the --box / --mask objects (name or 1-based id; once for all, or once "
-        "per object in order); needed by models that take the category (category_input)",
+        "per object in order); default: the model's predicted category where it has a category "
+        "head, else none",
+    )
+    parser.add_argument(
+        "--box-mask",
+        choices=BOX_MASK_METHODS,
+        default=DEFAULT_BOX_MASK,
+        help="for models trained on masked crops: how a --box (or a detection without a mask) "
+        "gets its mask; grabcut segments the box, none keeps the background (default: "
+        f"{DEFAULT_BOX_MASK})",
     )
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument(
@@ -103,6 +134,9 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
+        "--quiet", action="store_true", help="no warnings (errors are still reported)"
+    )
+    parser.add_argument(
         "--overwrite",
         action="store_true",
         help="replace an earlier prediction in OUT/<image stem>/ (default: refuse)",
@@ -119,6 +153,36 @@ def _given_categories(args, count: int) -> list:
         raise UserError(f"--category: {len(given)} values for {count} objects (give 1 or {count})")
     values = [int(v) if v.isdigit() else v for v in given]
     return values * count if len(values) == 1 else values
+
+
+def check_category_option(values: list[str] | None, categories: list[str]) -> None:
+    """Refuse a --category that is not one of the model's ``categories`` (a name or a 1-based
+    id), listing them; a model without a category list echoes any name."""
+    if not values or not categories:
+        return
+    for value in values:
+        if value.isdigit():
+            if not 1 <= int(value) <= len(categories):
+                raise UserError(
+                    f"--category: id {value} is not one of this model's 1..{len(categories)} "
+                    f"({', '.join(categories)})"
+                )
+        elif value not in categories:
+            raise UserError(
+                f"--category: {value!r} is not one of this model's categories "
+                f"({', '.join(categories)}; or their 1-based ids)"
+            )
+
+
+def _check_categories_known(predictor, labels: list, image_path: Path) -> None:
+    """A model that takes the category, and cannot predict it, needs one for every object."""
+    if predictor.config.category_input and not predictor.predicts_category:
+        if any(label is None for label in labels):
+            raise UserError(
+                f"{image_path}: this model takes each object's category as input and cannot "
+                "predict it here (its category head is not in the ONNX graph): give --category "
+                f"NAME (one of {', '.join(predictor.categories)})"
+            )
 
 
 def _mask_background(text: str) -> int:
@@ -168,8 +232,12 @@ def _objects_for_image(image_path: Path, image_hw, args, folder_mode: bool):
     return [d.box for d in detections], masks, labels, [d.score for d in detections]
 
 
-def write_outputs(image_path: Path, pixels, K, predictions, out_dir: Path, binary, html=False):
-    """Every output file of one image (module docstring); ``html``: also ``page.html``."""
+def write_outputs(
+    image_path: Path, pixels, K, predictions, out_dir: Path, binary, html=False, K_source="given"
+):
+    """Every output file of one image (module docstring); ``html``: also ``page.html``;
+    ``K_source``: where ``K`` came from (:class:`glissando.predict_camera.CameraIntrinsics`),
+    written into every ``pose.json`` and the page."""
     import json
 
     import numpy as np
@@ -187,12 +255,15 @@ def write_outputs(image_path: Path, pixels, K, predictions, out_dir: Path, binar
         pose = prediction.pose_dict()
         pose["image"] = str(image_path)
         pose["K"] = K.tolist()
+        pose["K_source"] = K_source
         (folder / "pose.json").write_text(json.dumps(pose, indent=2) + "\n")
         colors = nocs_colors(prediction.points_canonical)
         write_ply(folder / "canonical.ply", prediction.points_canonical, colors, binary=binary)
         write_ply(folder / "camera.ply", prediction.points_camera, colors, binary=binary)
         args = (K, prediction.R, prediction.t, prediction.s, prediction.points_canonical)
         Image.fromarray(draw_overlay(image_u8, *args)).save(folder / "overlay.png")
+        if prediction.mask_source == "grabcut":  # made here, so shown for checking
+            Image.fromarray(prediction.mask.astype(np.uint8) * 255).save(folder / "mask.png")
         combined = draw_overlay(combined, *args)
         summary.append(pose)
     Image.fromarray(combined).save(out_dir / "overlay.png")
@@ -200,27 +271,73 @@ def write_outputs(image_path: Path, pixels, K, predictions, out_dir: Path, binar
     if html:
         from glissando.pages import write_prediction_page
 
-        write_prediction_page(out_dir / "page.html", image_u8, K, predictions, image_path.name)
+        write_prediction_page(
+            out_dir / "page.html",
+            image_u8,
+            K,
+            predictions,
+            image_path.name,
+            intrinsics_source=K_source,
+        )
 
 
-def _predict_one(predictor, image_path: Path, K, args, folder_mode: bool, out_root: Path) -> int:
+def _intrinsics(image_path: Path, args):
+    """The image's :class:`glissando.predict_camera.CameraIntrinsics`: --intrinsics, else its
+    EXIF, else the --fov-deg guess."""
+    from glissando.predict_camera import CameraIntrinsics, photo_intrinsics
+    from glissando.predict_inputs import check_intrinsics
+
+    if args.intrinsics is not None:
+        return CameraIntrinsics(check_intrinsics(args.intrinsics, "--intrinsics"), "given")
+    return photo_intrinsics(image_path, args.fov_deg)
+
+
+def describe_object(prediction) -> str:
+    """One line per object for the command's output: category and its source, mask source."""
+    if prediction.category is None and prediction.category_id is None:
+        category = "no category"
+    else:
+        category = prediction.category or f"category id {prediction.category_id}"
+    if prediction.category_source == "predicted":
+        category += f" (predicted, p={prediction.category_probability:.2f})"
+    mask = {"given": "given mask", "grabcut": "mask by grabcut from the box"}.get(
+        prediction.mask_source, "no mask (box crop)"
+    )
+    return f"object {prediction.index:02d}: {category}; {mask}"
+
+
+def _predict_one(predictor, image_path: Path, args, folder_mode: bool, out_root: Path) -> list:
+    """Predict one image's objects and write its files; returns the lines that describe them."""
     from glissando.outputs import staged_dir
     from glissando.predict_inputs import load_image
 
     pixels = load_image(image_path)
+    camera = _intrinsics(image_path, args)
     boxes, masks, labels, scores = _objects_for_image(
         image_path, pixels.shape[:2], args, folder_mode
     )
     if not boxes:
         raise UserError(f"{image_path}: no objects (the detection list is empty)")
+    _check_categories_known(predictor, labels, image_path)
     # Masks when every object has one: the crops are then masked for models trained on masked
     # crops (config input_masked), and the boxes are the masks' boxes either way.
     objects = dict(masks=masks) if masks is not None else dict(boxes=boxes)
-    predictions = predictor.predict(pixels, K, **objects, categories=labels, scores=scores)
+    predictions = predictor.predict(
+        pixels, camera.K, **objects, categories=labels, scores=scores, box_mask=args.box_mask
+    )
     # All of an image's files appear at once, replacing an earlier prediction only as a whole.
     with staged_dir(out_root / image_path.stem, "--out", overwrite=args.overwrite) as staging:
-        write_outputs(image_path, pixels, K, predictions, staging, args.binary_ply, args.html)
-    return len(predictions)
+        write_outputs(
+            image_path,
+            pixels,
+            camera.K,
+            predictions,
+            staging,
+            args.binary_ply,
+            args.html,
+            K_source=camera.source,
+        )
+    return [f"intrinsics: {camera.describe()}", *map(describe_object, predictions)]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -229,9 +346,13 @@ def run(args: argparse.Namespace) -> int:
     from glissando.devices import resolve_device
     from glissando.outputs import check_fresh, output_dir
     from glissando.predict import DEFAULT_CROP_MARGIN, Predictor
+    from glissando.predict_camera import check_fov_deg
     from glissando.predict_inputs import check_intrinsics
 
-    K = check_intrinsics(args.intrinsics, "--intrinsics")
+    if args.intrinsics is not None:
+        check_intrinsics(args.intrinsics, "--intrinsics")
+    if args.fov_deg is not None:
+        check_fov_deg(args.fov_deg, "--fov-deg")
     if args.batch_size <= 0:
         raise UserError(f"--batch-size: must be positive, got {args.batch_size}")
     folder_mode = args.images is not None
@@ -267,9 +388,11 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         crop_margin=DEFAULT_CROP_MARGIN if args.crop_margin is None else args.crop_margin,
     )
+    check_category_option(args.category, predictor.categories)
     if not folder_mode:
-        count = _predict_one(predictor, images[0], K, args, False, args.out)
-        print(f"{images[0]}: {count} object(s) -> {args.out / images[0].stem}")
+        lines = _predict_one(predictor, images[0], args, False, args.out)
+        print(f"{images[0]}: {len(lines) - 1} object(s) -> {args.out / images[0].stem}")
+        print("\n".join(f"  {line}" for line in lines))
         return 0
     failures: list[str] = []
     internal_errors = 0
@@ -278,7 +401,7 @@ def run(args: argparse.Namespace) -> int:
     for image_path in bar:
         # One bad image never ends the run: its error is reported, counted, and the rest go on.
         try:
-            total += _predict_one(predictor, image_path, K, args, True, args.out)
+            total += len(_predict_one(predictor, image_path, args, True, args.out)) - 1
         except UserError as err:
             failures.append(str(err))
             bar.write(f"skipped: {err}", file=sys.stderr)
