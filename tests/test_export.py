@@ -232,9 +232,11 @@ def test_pose_options_export_camera_frame_poses_equal_to_pytorch(rotation_repr):
     category_id = torch.tensor([1, 4, 6, 2])
     with torch.inference_mode():
         out = model(image, K, category_id=category_id)
-    points, quaternion, translation, scale = session.run(
+    points, quaternion, translation, scale, category_logits = session.run(
         None, {"image": image.numpy(), "K_crop": K.numpy(), "category_id": category_id.numpy()}
     )
+    # The category head's logits are an output too (the Predictor names categories from them).
+    np.testing.assert_allclose(category_logits, out.category_logits.numpy(), atol=1e-4)
     # The sign of a quaternion is free; compare the rotations they give.
     from glissando.geometry import quaternion_to_matrix
 

@@ -139,6 +139,18 @@ def test_exif_of_other_kinds_is_ignored():
     assert exif_intrinsics(exif, WIDTH, HEIGHT)[0] is None
 
 
+def test_a_turned_photo_is_used_as_stored_with_a_warning(tmp_path):
+    from glissando.predict_inputs import load_image
+
+    path = _jpeg(tmp_path / "portrait.jpg", {0x0112: 6})
+    with pytest.warns(UserWarning, match="EXIF orientation 6 .*rotated 90 deg clockwise.* 320x240"):
+        pixels = load_image(path)
+    assert pixels.shape == (HEIGHT, WIDTH, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_image(_jpeg(tmp_path / "upright.jpg", {0x0112: 1}))
+
+
 # ------------------------------------------------------------------------------------------------
 # masks from boxes
 
@@ -256,20 +268,38 @@ def test_bad_photo_arguments_exit_2_with_one_line(weights, tmp_path, capsys, ext
     assert exit_info.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
 
 
-def test_an_onnx_model_that_takes_the_category_needs_the_option(weights, tmp_path, capsys):
-    """An exported graph has no category head output: the error names --category."""
+def test_onnx_models_predict_the_category_and_older_exports_ask_for_it(weights, tmp_path, capsys):
+    """The exported graph carries the category head's logits: the ONNX backend names the category
+    as the torch one does. A graph without that output (exported before it existed) cannot: the
+    error names --category."""
     pytest.importorskip("onnxruntime", reason="needs the [export] extra")
-    from glissando.export import export_onnx
+    import onnx
+
+    from glissando.export import CATEGORY_LOGITS_OUTPUT, export_onnx
     from glissando.weights import load_model
 
     model, meta = load_model(weights)
-    export_onnx(model, tmp_path / "model.onnx", meta=meta)
+    data = export_onnx(model, tmp_path / "model.onnx", meta=meta)
     photo = _jpeg(tmp_path / "photo.jpg", {0xA405: 26})
-    assert _predict(tmp_path / "model.onnx", photo, tmp_path / "out", "--box", *BOX) == 2
+    for name, model_path in (("torch", weights), ("onnx", tmp_path / "model.onnx")):
+        assert _predict(model_path, photo, tmp_path / name, "--box", *BOX) == 0
+    poses = [
+        json.loads((tmp_path / name / "photo" / "object_00" / "pose.json").read_text())
+        for name in ("torch", "onnx")
+    ]
+    assert poses[1]["category_source"] == "predicted"
+    assert poses[0]["category"] == poses[1]["category"]
+    assert poses[1]["category_probability"] == pytest.approx(poses[0]["category_probability"])
+    proto = onnx.load_from_string(data)
+    (logits,) = [o for o in proto.graph.output if o.name == CATEGORY_LOGITS_OUTPUT]
+    proto.graph.output.remove(logits)
+    (tmp_path / "older.onnx").write_bytes(proto.SerializeToString())
+    capsys.readouterr()
+    assert _predict(tmp_path / "older.onnx", photo, tmp_path / "old", "--box", *BOX) == 2
     err = capsys.readouterr().err
     assert "give --category NAME (one of bottle, bowl" in err and "Traceback" not in err
     extra = ["--box", *BOX, "--category", "mug"]
-    assert _predict(tmp_path / "model.onnx", photo, tmp_path / "out", *extra) == 0
+    assert _predict(tmp_path / "older.onnx", photo, tmp_path / "old", *extra) == 0
 
 
 def test_warning_lines_fold_newlines():

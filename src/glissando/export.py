@@ -14,6 +14,9 @@ output ``points``       (B, N, 3) float32     canonical cloud (NOCS frame)
 output ``quaternion``   (B, 4) float32        rotation canonical -> camera, unit, **xyzw**
 output ``translation``  (B, 3) float32        object centre in the camera frame, metres
 output ``scale``        (B,) float32          metric tight-bbox diagonal, metres
+output                  (B, C) float32        the auxiliary category head's logits (class ``k``
+``category_logits``                           is ``category_id = k + 1``); only for a model
+                                              with the head (``config.num_categories > 0``)
 ======================  ====================  ===============================================
 
 ``B`` is a dynamic axis; ``(H, W)`` is the config's ``image_size``. The pose convention is
@@ -52,6 +55,9 @@ from glissando.errors import UserError
 ONNX_INPUTS = ("image", "K_crop")
 CATEGORY_INPUT = "category_id"
 ONNX_OUTPUTS = ("points", "quaternion", "translation", "scale")
+#: The category head's output, after `ONNX_OUTPUTS`, for a model with the head (graphs exported
+#: before it existed lack it: the Predictor then cannot predict the category).
+CATEGORY_LOGITS_OUTPUT = "category_logits"
 ONNX_METADATA_KEY = "glissando_config"
 #: Metadata key naming the weight quantization of an exported model (absent: float32).
 ONNX_QUANTIZATION_KEY = "glissando_quantization"
@@ -69,6 +75,7 @@ __all__ = [
     "read_onnx_config",
     "verify_onnx",
     "onnx_inputs",
+    "onnx_outputs",
     "ONNX_INPUTS",
     "ONNX_OUTPUTS",
 ]
@@ -96,7 +103,15 @@ class InferenceGraph(torch.nn.Module):
         self, image: torch.Tensor, K_crop: torch.Tensor, category_id: torch.Tensor | None = None
     ):
         out = self.model(image, K_crop, category_id=category_id)
-        return out.points, out.quaternion, out.translation, out.scale
+        pose = (out.points, out.quaternion, out.translation, out.scale)
+        return pose if out.category_logits is None else (*pose, out.category_logits)
+
+
+def onnx_outputs(config) -> tuple[str, ...]:
+    """The graph's output names for a model config: `ONNX_OUTPUTS`, plus ``category_logits`` for
+    a model with the category head (``config.num_categories > 0``)."""
+    extra = (CATEGORY_LOGITS_OUTPUT,) if config.num_categories > 0 else ()
+    return ONNX_OUTPUTS + extra
 
 
 def example_inputs(config, batch: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
@@ -163,6 +178,7 @@ def export_onnx(
     # Batch 2 at trace time, so that nothing specialises on a batch of 1.
     example = example_inputs(config, batch=2)
     inputs = onnx_inputs(config)
+    outputs = onnx_outputs(config)
     buffer = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript exporter warns that it is deprecated; the choice is documented above.
@@ -185,20 +201,20 @@ def export_onnx(
                 example,
                 dynamo=True,
                 input_names=list(inputs),
-                output_names=list(ONNX_OUTPUTS),
+                output_names=list(outputs),
                 dynamic_shapes=tuple({0: batch} for _ in inputs),
                 opset_version=opset,
             )
             program.save(buffer)
         else:
-            dynamic = {name: {0: "batch"} for name in inputs + ONNX_OUTPUTS}
+            dynamic = {name: {0: "batch"} for name in inputs + outputs}
             torch.onnx.export(
                 graph,
                 example,
                 buffer,
                 dynamo=False,
                 input_names=list(inputs),
-                output_names=list(ONNX_OUTPUTS),
+                output_names=list(outputs),
                 dynamic_axes=dynamic,
                 opset_version=opset,
                 do_constant_folding=True,
@@ -232,7 +248,7 @@ def verify_onnx(model, model_bytes, batch_sizes=(1, 4), seed: int = 0) -> float:
         with torch.inference_mode():
             expected = InferenceGraph(model)(*inputs)
         got = session.run(None, {name: x.numpy() for name, x in zip(names, inputs)})
-        for name, e, g in zip(ONNX_OUTPUTS, expected, got):
+        for name, e, g in zip(onnx_outputs(model.config), expected, got):
             if g.shape != tuple(e.shape):
                 raise UserError(
                     f"ONNX output {name} has shape {g.shape}, expected {tuple(e.shape)}"
@@ -458,9 +474,11 @@ def read_onnx_config(session, source: str = "<onnx>") -> tuple[Any, dict]:
     inputs = [i.name for i in session.get_inputs()]
     outputs = [o.name for o in session.get_outputs()]
     expected = list(onnx_inputs(config))
-    if inputs != expected or outputs != list(ONNX_OUTPUTS):
+    # A model with the category head may lack its output (exported before it was added).
+    known_outputs = (list(ONNX_OUTPUTS), list(onnx_outputs(config)))
+    if inputs != expected or outputs not in known_outputs:
         raise UserError(
-            f"{source}: expected inputs {expected} and outputs {list(ONNX_OUTPUTS)}, "
+            f"{source}: expected inputs {expected} and outputs {list(onnx_outputs(config))}, "
             f"got {inputs} and {outputs}"
         )
     # The graph's static sizes must be the ones its metadata describes (an edited or mismatched

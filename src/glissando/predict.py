@@ -192,15 +192,16 @@ class _OnnxRunner:
 
     @property
     def has_category_logits(self) -> bool:
-        # The exported graph has the four outputs of glissando.export, no category logits.
-        return CATEGORY_LOGITS in self.output_names
+        from glissando.export import CATEGORY_LOGITS_OUTPUT
+
+        return CATEGORY_LOGITS_OUTPUT in self.output_names
 
     def __call__(
         self, images: np.ndarray, K_crop: np.ndarray, category_id: np.ndarray | None = None
     ) -> dict[str, np.ndarray]:
         import torch
 
-        from glissando.export import CATEGORY_INPUT
+        from glissando.export import CATEGORY_INPUT, CATEGORY_LOGITS_OUTPUT
         from glissando.geometry import quaternion_to_matrix
 
         feeds = {"image": images, "K_crop": K_crop}
@@ -215,8 +216,8 @@ class _OnnxRunner:
             "translation": out["translation"],
             "scale": out["scale"],
         }
-        if CATEGORY_LOGITS in out:
-            arrays[CATEGORY_LOGITS] = out[CATEGORY_LOGITS]
+        if CATEGORY_LOGITS_OUTPUT in out:
+            arrays[CATEGORY_LOGITS] = out[CATEGORY_LOGITS_OUTPUT]
         return arrays
 
 
@@ -296,8 +297,8 @@ class Predictor:
     @property
     def predicts_category(self) -> bool:
         """True when the model's category head (``config.num_categories > 0``) is available
-        through this backend, so that objects given without a category get the predicted one.
-        (An exported ONNX graph holds no head output.)"""
+        through this backend, so that objects given without a category get the predicted one
+        (an ONNX graph exported before the head's output was added lacks it)."""
         return self.config.num_categories > 0 and self._run.has_category_logits
 
     @classmethod
@@ -564,5 +565,5 @@ class Predictor:
 
     def _no_head_reason(self) -> str:
         if self.config.num_categories > 0 and not self.predicts_category:
-            return " and its category head is not in the exported ONNX graph"
+            return " and its ONNX graph has no category_logits output (re-export it)"
         return ""

@@ -180,8 +180,9 @@ def _check_categories_known(predictor, labels: list, image_path: Path) -> None:
         if any(label is None for label in labels):
             raise UserError(
                 f"{image_path}: this model takes each object's category as input and cannot "
-                "predict it here (its category head is not in the ONNX graph): give --category "
-                f"NAME (one of {', '.join(predictor.categories)})"
+                "predict it (its ONNX graph has no category_logits output; re-export it to "
+                f"predict the category): give --category NAME (one of "
+                f"{', '.join(predictor.categories)})"
             )
 
 
