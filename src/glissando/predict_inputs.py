@@ -85,6 +85,30 @@ def _convert_array(array: np.ndarray, name: str, warn: bool = True) -> np.ndarra
     return np.ascontiguousarray(out)
 
 
+#: EXIF Orientation values (tag 0x0112) -> how viewers show the stored pixels (1: as stored).
+EXIF_ORIENTATIONS = {
+    2: "mirrored",
+    3: "rotated 180 deg",
+    4: "flipped upside down",
+    5: "mirrored and rotated",
+    6: "rotated 90 deg clockwise",
+    7: "mirrored and rotated",
+    8: "rotated 90 deg counter-clockwise",
+}
+
+
+def _warn_exif_orientation(pil, name: str) -> None:
+    """Warn when viewers show the photo turned: boxes drawn on the turned view would be wrong."""
+    orientation = pil.getexif().get(0x0112)
+    if orientation in EXIF_ORIENTATIONS:
+        warnings.warn(
+            f"{name}: EXIF orientation {orientation} (viewers show it "
+            f"{EXIF_ORIENTATIONS[orientation]}) is not applied: boxes, masks and intrinsics refer "
+            f"to the stored {pil.width}x{pil.height} pixels",
+            stacklevel=4,
+        )
+
+
 def load_image(image, name: str = "image") -> np.ndarray:
     """Any supported image -> ``(H, W, 3)`` float32 RGB in [0, 1].
 
@@ -95,6 +119,9 @@ def load_image(image, name: str = "image") -> np.ndarray:
             float in [0, 1] (the library's in-memory layout).
         name: how error messages and warnings call the image.
 
+    A file's EXIF orientation is not applied (the pixels are used as stored), with a warning
+    where it turns the photo in viewers.
+
     Raises:
         UserError: the file is missing or cannot be decoded (for example a truncated PNG), or the
             array has an unsupported shape, dtype or range. The message names the file.
@@ -104,6 +131,7 @@ def load_image(image, name: str = "image") -> np.ndarray:
     if isinstance(image, str | Path):
         path = Path(image)
         with open_image_file(path, "image") as pil:
+            _warn_exif_orientation(pil, str(path))
             return _convert_pil(pil, str(path))
     if isinstance(image, Image.Image):
         return _convert_pil(image, name)
