@@ -177,7 +177,7 @@ class _TorchRunner:
             "scale": out.scale.float().cpu().numpy(),
         }
         if out.category_logits is not None:
-            arrays["category_logits"] = out.category_logits.float().cpu().numpy()
+            arrays[CATEGORY_LOGITS] = out.category_logits.float().cpu().numpy()
         return arrays
 
     @property
