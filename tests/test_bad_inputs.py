@@ -69,6 +69,29 @@ CASES: dict[str, Case] = {
     ),
     "predict/device-typo": Case(_predict("--box 10 10 50 50 --device gpu"), 2, r"not a device"),
     "predict/batch-size": Case(_predict("--box 10 10 50 50 --batch-size 0"), 2, r"--batch-size"),
+    # --- predict: photos without intrinsics or category -----------------------------------------
+    "predict/fov-zero": Case(
+        "predict {weights} --image {image} --fov-deg 0 --box 10 10 50 50 --out {out}",
+        2,
+        r"--fov-deg: expected a horizontal field of view",
+    ),
+    "predict/fov-nan": Case(
+        "predict {weights} --image {image} --fov-deg nan --box 10 10 50 50 --out {out}",
+        2,
+        r"--fov-deg: expected",
+    ),
+    "predict/fov-and-intrinsics": Case(
+        _predict("--box 10 10 50 50 --fov-deg 60"), 2, r"not allowed with argument"
+    ),
+    "predict/category-unknown": Case(
+        _predict("--box 10 10 50 50 --category teapot"), 2, r"--category: 'teapot' is not one"
+    ),
+    "predict/category-id-range": Case(
+        _predict("--box 10 10 50 50 --category 0"), 2, r"--category: id 0 is not one"
+    ),
+    "predict/box-mask-typo": Case(
+        _predict("--box 10 10 50 50 --box-mask grab"), 2, r"--box-mask: invalid choice"
+    ),
     # --- predict: image and mask files ----------------------------------------------------------
     "predict/image-missing": Case(_predict("--box 1 1 5 5", image="{tmp}/no.png"), 2, "not found"),
     "predict/image-truncated": Case(

@@ -9,9 +9,10 @@ background's samples, those inside may be either. It was chosen by that measurem
 unmasked box crop and the ellipse inscribed in the box.
 
 GrabCut runs on the box and a ring of background around it (:data:`GRABCUT_CONTEXT`), resampled
-so that the longer side is at most :data:`GRABCUT_MAX_SIDE` pixels (a few milliseconds to tens of
-milliseconds per object, whatever the photo's size; the crop the network sees is smaller still),
-with a fixed random seed, so the same input gives the same mask.
+so that the longer side is at most :data:`GRABCUT_MAX_SIDE` pixels: its time per object (about
+0.1-0.3 s on one CPU core, docs/results.md) does not grow with the photo's size, and its mask is
+still finer than the crop the network sees. OpenCV's random generator is seeded first, so the
+same input gives the same mask.
 
 Boxes are ``(x0, y0, x1, y1)`` in pixel-edge coordinates (:mod:`glissando.predict`); masks are
 ``(H, W)`` bool arrays of the full image.
