@@ -20,7 +20,7 @@ and, with the ground-truth mask, the intrinsics' focal lengths scaled by each ``
 factor (a user's guess off by that much). It prints one table per study: mask IoU against the
 ground-truth mask, Chamfer x1000, 10deg10cm, rotation error, translation error, size error (the
 metrics of glissando.evaluation.records, means over categories) and, for the focal study, the
-median ratio of the predicted depth to the depth predicted with the true focal length.
+median ratios of the predicted depth and size to those predicted with the true focal length.
 """
 
 from __future__ import annotations
@@ -144,6 +144,7 @@ def main() -> None:
     ious: dict[str, list] = {m: [] for m in ("box, unmasked", "box + ellipse", "box + grabcut")}
     focal_rows: dict[str, list] = {f"focal x{f:g}": [] for f in (1.0, *args.focal_scales)}
     depth_ratios: dict[str, list] = {name: [] for name in focal_rows}
+    size_ratios: dict[str, list] = {name: [] for name in focal_rows}
     grabcut_seconds = 0.0
     start = time.perf_counter()
     for index in picked.astype(int):
@@ -182,7 +183,9 @@ def main() -> None:
         mask = grabcut.mask if grabcut.mask is not None else np.zeros_like(truth)
         ious["box + grabcut"].append(iou(mask, truth))
         rows["box + grabcut"].append(record_of(sample, grabcut, points))
-        predicted = run(categories=None, boxes=[box])
+        # The same crop as from the box (a mask's box sets it), without running GrabCut again.
+        objects = dict(boxes=[box]) if grabcut.mask is None else dict(masks=[grabcut.mask])
+        predicted = run(categories=None, **objects)
         rows["box + grabcut, predicted category"].append(record_of(sample, predicted, points))
         for scale in (1.0, *args.focal_scales):
             scaled = K.copy()
@@ -192,6 +195,7 @@ def main() -> None:
             off = run(intrinsics=scaled, masks=[truth])
             focal_rows[name].append(record_of(sample, off, points))
             depth_ratios[name].append(float(off.t[2] / with_truth.t[2]))
+            size_ratios[name].append(float(off.s / with_truth.s))
     count = len(rows["ground-truth mask"])
     print(
         f"{count} objects of {args.split} ({args.data}); user boxes: ground-truth box + "
@@ -204,7 +208,8 @@ def main() -> None:
     print(table("Masks from boxes", rows, categories, mask_iou))
     print()
     ratios = {
-        "depth / depth at true f": {m: f"{np.median(v):.3f}" for m, v in depth_ratios.items()}
+        "depth / depth at true f": {m: f"{np.median(v):.3f}" for m, v in depth_ratios.items()},
+        "size / size at true f": {m: f"{np.median(v):.3f}" for m, v in size_ratios.items()},
     }
     print(table("Focal length off (ground-truth masks)", focal_rows, categories, ratios))
 
