@@ -104,9 +104,10 @@ def is_nocs_camera_mask(rgb: np.ndarray) -> bool:
     )
 
 
-def check_boxes(boxes, image_hw: tuple[int, int]) -> list[np.ndarray]:
+def check_boxes(boxes, image_hw: tuple[int, int], names=None) -> list[np.ndarray]:
     """``(x0, y0, x1, y1)`` boxes (one or ``(M, 4)``) checked against an ``(H, W)`` image and
-    clipped to it (up to :data:`BOX_TOLERANCE_PX` of overhang is accepted); errors name the box."""
+    clipped to it (up to :data:`BOX_TOLERANCE_PX` of overhang is accepted); errors name the box:
+    ``boxes[i] = [...]``, or ``names[i]`` where the caller names them (the app: ``box 2``)."""
     try:
         array = np.asarray(boxes, dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -120,7 +121,7 @@ def check_boxes(boxes, image_hw: tuple[int, int]) -> list[np.ndarray]:
     hi_x, hi_y = width - 0.5 + BOX_TOLERANCE_PX, height - 0.5 + BOX_TOLERANCE_PX
     out = []
     for i, box in enumerate(array):
-        name = f"boxes[{i}] = {box.tolist()}"
+        name = f"boxes[{i}] = {box.tolist()}" if names is None else names[i]
         if not np.all(np.isfinite(box)):
             raise UserError(f"{name}: box contains NaN or infinite values")
         if not (box[2] > box[0] and box[3] > box[1]):
