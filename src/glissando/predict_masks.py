@@ -109,7 +109,7 @@ def grabcut_mask(
         inset_x, inset_y = max(1, small_w // 50), max(1, small_h // 50)
         x, y, x_end, y_end = inset_x, inset_y, small_w - inset_x, small_h - inset_y
     if x_end - x < 2 or y_end - y < 2:
-        return _box_filled(box, width, height)  # too small to segment: the box is the mask
+        return filled_box_mask(box, width, height)  # too small to segment: the box is the mask
     labels = np.zeros((small_h, small_w), np.uint8)
     background_model = np.zeros((1, 65), np.float64)
     foreground_model = np.zeros((1, 65), np.float64)
@@ -133,7 +133,9 @@ def grabcut_mask(
     return mask & inside
 
 
-def _box_filled(box, width: int, height: int) -> np.ndarray:
+def filled_box_mask(box, width: int, height: int) -> np.ndarray:
+    """The ``(H, W)`` bool mask of the pixels whose centres lie in the pixel-edge ``box`` (clipped
+    to the image, at least one pixel): what a box without a mask crops."""
     c0, r0, c1, r1 = _box_pixels(box, width, height)
     mask = np.zeros((height, width), bool)
     mask[r0 : r1 + 1, c0 : c1 + 1] = True

@@ -6,6 +6,8 @@ origin, tight-bbox diagonal 1), pose ``x_cam = s * R @ x_can + t``.
 
 - :func:`draw_overlay` draws a posed canonical cloud, the object's 3-D box and its axes on an image
   (numpy + Pillow only, no matplotlib: usable in DataLoader workers and the CLI).
+- :func:`draw_masks` tints each object's mask on an image and outlines its box, to show which
+  pixels each crop kept (the app's "masks used").
 - :func:`plot_points` draws a cloud into a matplotlib 3-D axes, for figure grids.
 
 Point splatting has a slow, obviously-correct twin (:func:`_splat_points_naive`) that the tests
@@ -16,7 +18,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["draw_overlay", "plot_points", "nocs_colors", "box_corners", "BOX_EDGES"]
+__all__ = [
+    "draw_overlay",
+    "draw_masks",
+    "plot_points",
+    "nocs_colors",
+    "box_corners",
+    "BOX_EDGES",
+    "OBJECT_COLORS",
+]
 
 # The 12 edges of a box whose 8 corners are ordered as in :func:`box_corners` (corner index bits
 # are (x, y, z) sign bits: bit 2 -> x, bit 1 -> y, bit 0 -> z).
@@ -28,6 +38,11 @@ BOX_EDGES: tuple[tuple[int, int], ...] = (
 
 _AXIS_COLORS = ((230, 30, 30), (30, 200, 30), (40, 90, 255))  # x red, y green, z blue
 _BOX_COLOR = (255, 220, 0)
+#: One colour per object, in order (repeating after ten): matplotlib's "tab10" palette.
+OBJECT_COLORS: tuple[tuple[int, int, int], ...] = (
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+)  # fmt: skip
 # Line segments are clipped to this depth (metres) before projection, so that a box partly behind
 # the camera still draws its visible part instead of wrapping through infinity.
 _NEAR_PLANE_M = 1e-3
@@ -279,6 +294,57 @@ def draw_overlay(
         if visible is None:
             continue
         draw.line([tuple(visible[0]), tuple(visible[1])], fill=color, width=int(line_width))
+    return np.asarray(pil_image).copy()
+
+
+def draw_masks(
+    image: np.ndarray,
+    masks,
+    boxes=None,
+    *,
+    alpha: float = 0.55,
+    line_width: int | None = None,
+) -> np.ndarray:
+    """Each object's mask tinted over a copy of ``image`` in its :data:`OBJECT_COLORS` colour,
+    and its box outlined in the same colour.
+
+    Args:
+        image: (H, W, 3) uint8 RGB image; not modified.
+        masks: per object an (H, W) bool mask (a box without a mask: pass the box's pixels,
+            :func:`glissando.predict_masks.filled_box_mask`).
+        boxes: per object a pixel-edge ``(x0, y0, x1, y1)`` box to outline, or None (no outline).
+        alpha: the tint's opacity over the mask's pixels.
+        line_width: outline width in pixels; default about 0.4% of the image diagonal, at least 1.
+
+    Returns:
+        (H, W, 3) uint8 RGB image.
+    """
+    from PIL import Image, ImageDraw
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    height, width = image.shape[:2]
+    out = image.astype(np.float32)
+    for k, mask in enumerate(masks):
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (height, width):
+            raise ValueError(f"masks[{k}]: shape {mask.shape} is not the image's {(height, width)}")
+        color = np.array(OBJECT_COLORS[k % len(OBJECT_COLORS)], np.float32)
+        out[mask] = (1.0 - alpha) * out[mask] + alpha * color
+    pil_image = Image.fromarray(np.round(out).astype(np.uint8))
+    if boxes is not None:
+        if line_width is None:
+            line_width = max(1, round(0.004 * float(np.hypot(width, height))))
+        draw = ImageDraw.Draw(pil_image)
+        for k, box in enumerate(boxes):
+            if box is None:
+                continue
+            x0, y0, x1, y1 = (float(v) for v in box)
+            # Pixel edges -> the centres of the box's outermost pixels (PIL draws on centres).
+            corners = [x0 + 0.5, y0 + 0.5, max(x0 + 0.5, x1 - 0.5), max(y0 + 0.5, y1 - 0.5)]
+            color = OBJECT_COLORS[k % len(OBJECT_COLORS)]
+            draw.rectangle(corners, outline=color, width=int(line_width))
     return np.asarray(pil_image).copy()
 
 
