@@ -219,9 +219,11 @@ def main() -> int:
 
 
 def _intrinsics():
-    from glissando.app import default_intrinsics
+    """The intrinsics every request types in (given, so no EXIF is read)."""
+    from glissando.predict_camera import fov_intrinsics
 
-    return default_intrinsics(WIDTH, HEIGHT)
+    K = fov_intrinsics(WIDTH, HEIGHT).K
+    return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
 
 
 def _labels(mask: Path) -> np.ndarray:

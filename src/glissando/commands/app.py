@@ -18,10 +18,15 @@ def register(subparsers) -> None:
         "app",
         help="local web app: upload an image, see pose, size and 3-D shape, download the files",
         description=(
-            "Serve a local page (Gradio) where you upload an image, check the intrinsics "
-            "(prefilled from the image size), give the object by a mask or a box (typed or drawn "
-            "by two clicks) and its category where the model needs one, run the model, see the "
-            "overlay and the 3-D result and download the PLY clouds, pose.json and page.html. "
+            "Serve a local page (Gradio) that takes the path of glissando predict for a photo: "
+            "upload an image and give the objects by boxes (one x0 y0 x1 y1 per line, typed, or "
+            "two clicks on the image for each) or by a mask image. The intrinsics are prefilled "
+            "from the photo's EXIF, else a field-of-view guess, as predict without --intrinsics, "
+            "and the page names their source (edit them to give your camera's); the category "
+            "may be left to the model's category head (the table says predicted); a model "
+            "trained on masked crops gets a GrabCut mask from each box (an option as "
+            "--box-mask), shown as the masks used. Run shows the overlay, the masks, the 3-D "
+            "result and the pose table, and offers the PLY clouds, pose.json and page.html. "
             "Binds 127.0.0.1 (this machine only) unless --host says otherwise. "
             "Needs the [app] extra. See docs/inference.md."
         ),
