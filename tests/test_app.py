@@ -421,7 +421,7 @@ def test_app_end_to_end_in_the_browser(served, predictor, scene):
         find("#image-input input[type=file]").send_keys(str(scene / "scene.png"))
         # Prefilled as `glissando predict` takes them: no EXIF in a PNG, so the guess, named.
         fx = fov_intrinsics(WIDTH, HEIGHT).K[0, 0]
-        wait.until(lambda d: _field(find("#fx input")) == pytest.approx(fx))
+        wait.until(lambda d: _field(find("#fx input")) == pytest.approx(fx, abs=1e-3))
         assert find("#cx input").get_attribute("value") == "79.5"
         wait.until(lambda d: "a guess (60 deg horizontal FOV (no EXIF))"
                    in find("#intrinsics-source").text)  # fmt: skip
@@ -521,8 +521,8 @@ def test_app_photo_with_only_boxes_in_the_browser(served, scene):
         wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#run"))
         find("#image-input input[type=file]").send_keys(str(scene / "photo.jpg"))
         # The intrinsics come prefilled from the photo's EXIF, and the page says so.
-        wait.until(lambda d: _field(find("#fx input")) == pytest.approx(focal))
-        assert _field(find("#fy input")) == pytest.approx(focal)
+        wait.until(lambda d: _field(find("#fx input")) == pytest.approx(focal, abs=1e-3))
+        assert _field(find("#fy input")) == pytest.approx(focal, abs=1e-3)
         wait.until(lambda d: f"EXIF (FocalLengthIn35mmFilm {FOCAL_35MM} mm)"
                    in find("#intrinsics-source").text)  # fmt: skip
         # The category is left to the model, the box mask to GrabCut.

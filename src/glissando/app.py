@@ -418,7 +418,8 @@ def build_app(
         except UserError as err:
             raise gr.Error(str(err), print_exception=False) from None
         K = camera.K
-        values = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        # Shown to 3 decimals; left so, the run takes the photo's exact K (on_run).
+        values = tuple(round(float(v), 3) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
         return (*values, _intrinsics_note(camera.source), "", None, values)
 
     def on_click(first, text, evt):
