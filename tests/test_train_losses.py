@@ -390,6 +390,8 @@ def test_category_term_is_the_cross_entropy_of_one_based_ids_and_checks_its_inpu
         ("model.pose_hidden=[.nan]", r"pose_hidden must be of the kind of its default"),
         ("loss.w_pose=true", r"loss.w_pose must be a finite number >= 0, got True"),
         ("loss.emd_method=abc", r"loss.emd_method must be one of"),
+        ("model.num_categories=2000000000", r"asks for a network of [\d,]+ parameters"),
+        ("model.image_pose_pool=200000", r"asks for a network of [\d,]+ parameters"),
     ],
 )
 def test_training_config_values_of_the_wrong_kind_are_user_errors(override, message):

@@ -325,7 +325,7 @@ def validate_config(config: dict, source: str = "config") -> dict:
     for section in ("model", "data", "loss", "optim", "trainer"):
         if not isinstance(config.get(section), dict):
             raise UserError(f"{source}: section {section!r} must be a mapping")
-    model_config_from(config["model"], source)
+    check_network_size(model_config_from(config["model"], source), source)
     from glissando.losses import LossConfig
 
     try:
@@ -432,6 +432,39 @@ def save_config(config: dict, path: str | Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(yaml.safe_dump(config, sort_keys=False))
     os.replace(tmp, path)
+
+
+#: The largest network a training config may ask for: 2e9 parameters are 8 GB of float32 weights
+#: and ~32 GB with their gradients and Adam's two moments, 30x the paper's 67 M network. Sizes
+#: that each pass their own field's check (2e9 categories, a pose pool of 2e9 cells) can still
+#: multiply into a network no machine holds; this catches them before anything is allocated.
+MAX_TRAINING_PARAMETERS = 2_000_000_000
+
+
+def check_network_size(model_config, source: str = "config") -> int:
+    """The parameter count of the network ``model_config`` describes, counted on the meta
+    device (no memory); raises UserError naming ``source`` when it cannot be built or exceeds
+    `MAX_TRAINING_PARAMETERS`."""
+    import torch
+
+    from glissando.model import GlissandoNet
+
+    try:
+        with torch.device("meta"):
+            count = sum(p.numel() for p in GlissandoNet(model_config).parameters())
+    except (RuntimeError, OverflowError, ValueError, TypeError, MemoryError) as err:
+        raise UserError(
+            f"{source}: the model config asks for a network that cannot exist "
+            f"({type(err).__name__}: {str(err)[:200]})"
+        ) from err
+    if count > MAX_TRAINING_PARAMETERS:
+        raise UserError(
+            f"{source}: the model config asks for a network of {count:,} parameters "
+            f"({4 * count / 1e9:,.0f} GB of float32 weights); at most "
+            f"{MAX_TRAINING_PARAMETERS:,} are trained (check model.num_categories, "
+            "model.image_pose_pool, model.latent_dim and the layer widths)"
+        )
+    return count
 
 
 def model_config_from(section: Mapping, source: str = "config"):
