@@ -160,19 +160,6 @@ def print_accuracy(result: dict) -> None:
     print()
 
 
-def matmul_rate(repeats: int = 5) -> float:
-    """Best float32 FLOP/s of a 2048 x 2048 x 2048 torch matmul (the machine's anchor, as in
-    benchmarks/bench_model.py), with the current torch threads."""
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    a @ b
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - start)
-    return 2 * 2048**3 / best
-
-
 def _boxes(count: int, rng: np.random.Generator) -> np.ndarray:
     corners = rng.uniform([0, 0], [500, 340], size=(count, 2))
     sizes = rng.uniform(60, 140, size=(count, 1))
@@ -221,9 +208,11 @@ def main(argv=None) -> int:
         parser.error("--checkpoint and --data go together")
     if args.skip_latency and args.checkpoint is None:
         parser.error("--skip-latency: needs --checkpoint and --data")
+    from bench_model import matmul_rate  # the machine's anchor, one definition for the benches
+
     torch.set_num_threads(args.threads)
     print(
-        f"# machine: fp32 matmul rate {matmul_rate() / 1e9:.1f} GFLOP/s (2048^3, "
+        f"# machine: fp32 matmul rate {matmul_rate(5) / 1e9:.1f} GFLOP/s (2048^3, "
         f"{args.threads} thread(s)), load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} CPUs"
     )
     # The int8 rows depend on the CPU's integer instructions more than on its float32 rate.

@@ -198,19 +198,6 @@ def worker_main(args) -> None:
 
 
 # -- the parent ----------------------------------------------------------------------------
-def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
-    import torch
-
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best / 1e9
-
-
 def git(*args: str) -> str:
     return subprocess.run(
         ["git", *args], cwd=ROOT, check=True, capture_output=True, text=True
@@ -260,6 +247,7 @@ class Worker:
 def header_lines(args, ref_commit: str) -> list[str]:
     import torch
 
+    from bench_model import matmul_rate  # the machine's anchor, one definition for the benches
     from glissando.devices import cpu_line
 
     head = git("rev-parse", "--short", "HEAD")
@@ -270,7 +258,7 @@ def header_lines(args, ref_commit: str) -> list[str]:
     return [
         f"date {datetime.date.today().isoformat()}, current {head}{dirty}, reference {ref_commit}",
         f"CPU: {cpu_line()}; {os.cpu_count()} logical CPUs",
-        f"matmul 2048^2 float32: {matmul_gflops():.1f} GFLOP/s; torch {torch.__version__}, "
+        f"matmul 2048^2 float32: {matmul_rate(5) / 1e9:.1f} GFLOP/s; torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads; load average at start {load}",
         "batches: "
         + (f"the demo DataLoader over {args.data}" if args.data else "synthetic (64x64, 512 pts)"),
