@@ -1,8 +1,8 @@
 # The `make demo` run: GlissandoConfig.demo() (64x64 crops, 512 points) trained on the
 # synthetic NOCS-format set that `glissando demo` generates (2,000 training frames of 240
 # instances per category, no distractors; glissando.demo.DEMO_DATA), sized for a 2-core CPU
-# (with the cached crop windows 2,580 steps took 13 min at 3.3 steps/s on an AVX-512 CPU and
-# 17 min at 2.5 steps/s on an AVX2 one, 2026-12-22). Measured
+# (with the cached crop windows 2,580 steps took 13 min at 3.2 steps/s on an AVX-512 CPU,
+# 2026-12-20, and 17 min at 2.5 steps/s on an AVX2 one, 2026-12-22). Measured
 # results and the diagnosis behind every choice below: docs/results.md, Demo.
 name: demo
 seed: 0
