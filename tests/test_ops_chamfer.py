@@ -87,7 +87,11 @@ def test_bounded_search_finds_the_explicit_nearest_point(case, dtype):
     x, y = x.to(dtype), y.to(dtype)
     ref = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).argmin(dim=2)
     assert torch.equal(nearest_neighbor_indices(x, y, search="bound"), ref)
-    assert torch.equal(nearest_neighbor_indices(x, y), ref)  # auto: "bound" on the CPU
+    # auto ("topk"): a nearest point too; on the lattice, where more than its 4 candidates can
+    # tie, not always the lowest index of the tied ones.
+    distance = ((x[:, :, None] - y[:, None]) ** 2).sum(-1)
+    found = distance.gather(2, nearest_neighbor_indices(x, y)[..., None]).squeeze(-1)
+    torch.testing.assert_close(found, distance.gather(2, ref[..., None]).squeeze(-1))
     if case == "demo":  # the demo's Chamfer loss: values and gradients against the full matrix
         xr, yr = x.clone().requires_grad_(), y.clone().requires_grad_()
         weights = torch.rand(b, generator=g, dtype=torch.float64).to(dtype)
@@ -97,7 +101,8 @@ def test_bounded_search_finds_the_explicit_nearest_point(case, dtype):
             torch.testing.assert_close(a, c)
 
 
-def test_nearest_search_auto_is_the_bound_on_the_cpu(monkeypatch):
+def test_nearest_search_auto_is_the_top4_search(monkeypatch):
+    # The bound search measured slower on realistic clouds (docs/results.md): auto never picks it.
     from glissando.ops import chamfer
 
     calls = []
@@ -105,6 +110,8 @@ def test_nearest_search_auto_is_the_bound_on_the_cpu(monkeypatch):
     monkeypatch.setattr(chamfer, "_bounded_nearest", lambda *a: calls.append(1) or real(*a))
     x, y = _pair(1, 2, 20, 30, torch.float32)
     nearest_neighbor_indices(x, y)
+    assert not calls
+    nearest_neighbor_indices(x, y, search="bound")
     assert calls
     with pytest.raises(ValueError, match="search must be auto or one of"):
         nearest_neighbor_indices(x, y, search="fast")

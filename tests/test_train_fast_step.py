@@ -162,7 +162,8 @@ def test_a_bad_switch_value_names_the_key(key, value):
         load_config(None, [f"{key}={value}"])
 
 
-def test_the_switches_default_to_auto():
+def test_the_switches_default_to_what_was_measured_faster():
+    # Fused Adam where torch has it; channels-last off (slower backward on an AVX2 CPU).
     config = load_config(None, [])
-    assert config["optim"]["fused"] == "auto" and config["trainer"]["channels_last"] == "auto"
+    assert config["optim"]["fused"] == "auto" and config["trainer"]["channels_last"] is False
     assert copy.deepcopy(config) == config

@@ -61,16 +61,16 @@ def nearest_neighbor_indices(
     neighbours except in exact-tie cases, which the re-check resolves), then the candidates'
     explicit distances decide. Memory: one (B, rows, M) block at a time, ``block_elements`` total.
 
-    ``search="bound"`` (``"auto"`` for CPU tensors, where ``topk`` was ~40% of the demo's loss
-    time; docs/training.md, "CPU step profile") replaces the 4 candidates by a rounding-error
-    bound: a row whose expansion has one entry within the bound of its minimum takes that
-    entry (every other point is then farther in the explicit distance too); the few rows with
-    several entries in the bound take the explicit minimum over those entries (lowest index
-    among ties). It reads the host once per block (the count of such rows), so ``"auto"``
-    keeps ``"topk"`` for accelerators.
+    ``search="bound"`` replaces the 4 candidates by a rounding-error bound: a row whose
+    expansion has one entry within the bound of its minimum takes that entry (every other point
+    is then farther in the explicit distance too); the few rows with several entries in the
+    bound take the explicit minimum over those entries (lowest index among ties). It reads the
+    host once per block. ``"auto"`` is ``"topk"`` on every device: on the demo's clouds (B = 32,
+    N = 512, AVX2 CPU, 2026-12-22) the bound search measured 2.1-2.6x slower than the top-4
+    search except on near-collapsed clouds (docs/results.md, "Demo training step on the CPU").
     """
     if search == "auto":
-        search = "bound" if x.device.type == "cpu" else "topk"
+        search = "topk"
     if search not in NEAREST_SEARCHES:
         raise ValueError(f"search must be auto or one of {NEAREST_SEARCHES}, got {search!r}")
     batch, num_x, _ = x.shape

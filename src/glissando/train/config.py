@@ -104,9 +104,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "monitor_mode": "min",
         "progress_bar": "auto",  # auto (tqdm on a terminal, else text lines) | tqdm | text | none
         "deterministic": False,
-        # The image batch in channels-last (NHWC) layout, which oneDNN's CPU convolutions run
-        # without reordering (auto: on CPU tensors only; the weights keep their layout).
-        "channels_last": "auto",
+        # The image batch in channels-last (NHWC) layout for oneDNN's CPU convolutions (auto: on
+        # CPU tensors only). Off by default: on the AVX2 CPU of 2026-12-22 it made the demo's
+        # backward pass 27% slower (benchmarks/bench_train_step.py, docs/results.md).
+        "channels_last": False,
     },
 }
 

@@ -148,7 +148,7 @@ class GlissandoLightningModule(pl.LightningModule):
     # -- steps ----------------------------------------------------------------------------
     def forward(self, batch: Mapping, training: bool):
         image = batch["image"]
-        setting = self.hparams["train"].get("trainer", {}).get("channels_last", "auto")
+        setting = self.hparams["train"].get("trainer", {}).get("channels_last", False)
         if channels_last_for(image, setting):
             # Same values; the convolutions (most of a CPU step) skip their layout reorders.
             batch = {**batch, "image": image.contiguous(memory_format=torch.channels_last)}
