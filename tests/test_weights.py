@@ -10,6 +10,7 @@ import torch
 
 from glissando.errors import UserError
 from glissando.model import GlissandoConfig, GlissandoNet
+from glissando.model.config import MAX_NUM_POINTS
 from glissando.weights import (
     convert_checkpoint,
     load_model,
@@ -239,19 +240,20 @@ def test_cli_converts_a_training_checkpoint(tmp_path, capsys):
 
 
 def test_config_asking_for_more_than_its_file_holds_is_refused_before_allocation(tmp_path):
-    """A config.json (or checkpoint) asking for 2e9 points would make a 144 GB decoder: the
-    tensor shapes are compared on a meta-device model first, and the message names the tensor."""
+    """A config.json (or checkpoint) asking for more points than its file holds: the tensor
+    shapes are compared on a meta-device model first, and the message names the tensor. (2e9
+    points, a 144 GB decoder, is refused earlier by the bound on num_points.)"""
     model = _random_model()
     save_pretrained(model, tmp_path / "w", CATEGORIES)
     config_path = tmp_path / "w" / "config.json"
     meta = json.loads(config_path.read_text())
-    meta["model"]["num_points"] = 2_000_000_000
+    meta["model"]["num_points"] = MAX_NUM_POINTS
     config_path.write_text(json.dumps(meta))
     with pytest.raises(UserError, match=r"config\.json|model\.safetensors: tensor .* has shape"):
         load_pretrained(tmp_path / "w")
     checkpoint = _fake_checkpoint(model, tmp_path / "big.ckpt")
     data = torch.load(checkpoint, weights_only=True)
-    data["hyper_parameters"]["model"]["num_points"] = 2_000_000_000
+    data["hyper_parameters"]["model"]["num_points"] = MAX_NUM_POINTS
     torch.save(data, checkpoint)
     with pytest.raises(UserError, match=r"big\.ckpt: tensor .* has shape"):
         load_training_checkpoint(checkpoint)
@@ -282,7 +284,7 @@ def test_files_that_are_not_checkpoints_say_what_they_are(tmp_path, content, mes
     ("change", "message"),
     [
         ({"version": True}, r"unsupported weights version True"),
-        ({"model": {"num_points": 10**30}}, r"asks for a network that cannot exist"),
+        ({"model": {"num_points": 10**30}}, r"num_points must be at most 100,000 points"),
         ({"model": {"unet_base_channels": 2_000_000_000}}, r"asks for a network that cannot"),
     ],
 )
