@@ -249,15 +249,9 @@ def _build_model(config, state: dict, source: Path):
     import torch
 
     from glissando.model import GlissandoNet
+    from glissando.model.glissando import network_on_meta
 
-    try:
-        with torch.device("meta"):
-            expected = GlissandoNet(config).state_dict()
-    except (RuntimeError, OverflowError, ValueError, TypeError) as err:  # sizes past any tensor
-        raise UserError(
-            f"{source}: the model config asks for a network that cannot exist "
-            f"({type(err).__name__}: {str(err)[:200]}); the file's config is corrupt"
-        ) from err
+    expected = network_on_meta(config, source, "; the file's config is corrupt").state_dict()
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise UserError(f"{source}: the weights are not a mapping of names to tensors")
     missing = sorted(set(expected) - set(state))

@@ -89,6 +89,23 @@ def predicted_category_ids(category_logits: torch.Tensor) -> torch.Tensor:
     return category_logits.argmax(dim=1) + 1
 
 
+def network_on_meta(config: GlissandoConfig, source: str, hint: str = "") -> GlissandoNet:
+    """``GlissandoNet(config)`` built on the meta device: its tensors' names, shapes and counts
+    without their memory, so that a config asking for sizes no machine holds is refused before
+    anything is allocated. Raises UserError naming ``source`` (``hint`` appended) where the sizes
+    are past any tensor."""
+    from glissando.errors import UserError
+
+    try:
+        with torch.device("meta"):
+            return GlissandoNet(config)
+    except (RuntimeError, OverflowError, ValueError, TypeError, MemoryError) as err:
+        raise UserError(
+            f"{source}: the model config asks for a network that cannot exist "
+            f"({type(err).__name__}: {str(err)[:200]}){hint}"
+        ) from err
+
+
 class GlissandoNet(nn.Module):
     """Glissando-Net. ``norm_layer(channels) -> nn.Module`` overrides the GroupNorm default."""
 

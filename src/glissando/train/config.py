@@ -446,18 +446,9 @@ def check_network_size(model_config, source: str = "config") -> int:
     """The parameter count of the network ``model_config`` describes, counted on the meta
     device (no memory); raises UserError naming ``source`` when it cannot be built or exceeds
     `MAX_TRAINING_PARAMETERS`."""
-    import torch
+    from glissando.model.glissando import network_on_meta
 
-    from glissando.model import GlissandoNet
-
-    try:
-        with torch.device("meta"):
-            count = sum(p.numel() for p in GlissandoNet(model_config).parameters())
-    except (RuntimeError, OverflowError, ValueError, TypeError, MemoryError) as err:
-        raise UserError(
-            f"{source}: the model config asks for a network that cannot exist "
-            f"({type(err).__name__}: {str(err)[:200]})"
-        ) from err
+    count = sum(p.numel() for p in network_on_meta(model_config, source).parameters())
     if count > MAX_TRAINING_PARAMETERS:
         raise UserError(
             f"{source}: the model config asks for a network of {count:,} parameters "
