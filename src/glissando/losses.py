@@ -254,7 +254,7 @@ def axis_twist_loss(output: Any, R_gt: torch.Tensor, axis_only: torch.Tensor) ->
 
     With the axis classifier (``output.axis_logits``, ``model.axis_bins > 0``) the axis term is
     the cross-entropy towards the direction nearest the true axis (head frame) plus the mean
-    chord between the true axis and the refined axes (`glissando.model.heads.refined_axis`) of
+    chord between the true axis and the refined axes (`glissando.model.heads.refined_axes`) of
     every direction within one lattice spacing of it (`axis_bins_near`; the nearest always):
     overlapping bins, so that when the classifier picks a neighbour of the right direction (the
     axes of standing objects spread over several directions with the camera's elevation), that
@@ -265,6 +265,7 @@ def axis_twist_loss(output: Any, R_gt: torch.Tensor, axis_only: torch.Tensor) ->
         axis_bins_near,
         axis_twist_from_rotation,
         nearest_axis_bin,
+        refined_axes,
         twist_bin_targets,
     )
 
@@ -283,8 +284,7 @@ def axis_twist_loss(output: Any, R_gt: torch.Tensor, axis_only: torch.Tensor) ->
         bins = axis_logits.shape[1]
         target = nearest_axis_bin(axis_gt, bins)
         directions = axis_bin_directions(bins, axis_gt.device, axis_gt.dtype)
-        refined = directions[None] + output.axis_residuals.float()  # (B, M, 3)
-        refined = refined / torch.linalg.vector_norm(refined, dim=-1, keepdim=True).clamp_min(1e-8)
+        refined = refined_axes(directions, output.axis_residuals.float())  # (B, M, 3)
         chords = torch.sqrt((refined - axis_gt[:, None]).pow(2).sum(dim=-1) + 1e-12)  # (B, M)
         near = axis_bins_near(axis_gt, bins).to(chords.dtype)
         axis_chord = (chords * near).sum(dim=1) / near.sum(dim=1)

@@ -137,14 +137,12 @@ def axis_bins_near(axis: torch.Tensor, bins: int) -> torch.Tensor:
     return near | nearest
 
 
-def refined_axis(
-    directions: torch.Tensor, residuals: torch.Tensor, index: torch.Tensor
-) -> torch.Tensor:
-    """``normalize(d_k + r_k)`` for ``index k (B,)``: ``directions (M, 3)``, ``residuals (B, M,
-    3)`` -> ``(B, 3)`` unit vectors."""
-    pick = index.view(-1, 1, 1).expand(-1, 1, 3)
-    axis = directions[index] + residuals.gather(1, pick).squeeze(1)
-    return axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-8)
+def refined_axes(directions: torch.Tensor, residuals: torch.Tensor) -> torch.Tensor:
+    """``normalize(d_k + r_k)`` for every direction: ``directions (M, 3)``, ``residuals (B, M,
+    3)`` -> ``(B, M, 3)`` unit vectors (the decoder picks the most likely one, the loss trains
+    those near the true axis)."""
+    axes = directions[None] + residuals
+    return axes / torch.linalg.vector_norm(axes, dim=-1, keepdim=True).clamp_min(1e-8)
 
 
 def _init_output(layer: nn.Linear, bias: Sequence[float], zero: bool = False) -> None:
@@ -246,7 +244,8 @@ def decode_axis_twist(raw: torch.Tensor, bins: int, axis_bins: int = 0) -> AxisT
         axis_logits = raw[:, :axis_bins]
         axis_residuals = raw[:, axis_bins : 4 * axis_bins].reshape(-1, axis_bins, 3)
         directions = axis_bin_directions(axis_bins, raw.device, raw.dtype)
-        axis = refined_axis(directions, axis_residuals, axis_logits.argmax(dim=-1))
+        pick = axis_logits.argmax(dim=-1).view(-1, 1, 1).expand(-1, 1, 3)
+        axis = refined_axes(directions, axis_residuals).gather(1, pick).squeeze(1)
         start = 4 * axis_bins
     else:
         axis = raw[:, :3]
