@@ -31,7 +31,7 @@ from glissando.train.data import build_dataset
 from glissando.weights import load_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from pose_mode_probe import ALWAYS_STANDING, LYING_ANGLE_DEG  # noqa: E402
+from pose_mode_probe import ALWAYS_STANDING, axis_mode, image_up  # noqa: E402
 
 
 def _label_agreement(sample) -> tuple[float, float]:
@@ -83,13 +83,10 @@ def main(argv: list[str]) -> int:
             for s, R_pred in zip(chunk, out.rotation, strict=True):
                 if s["category"] not in ("bottle", "can"):
                     continue
-                axis = s["R"][:, 1].double().numpy()
-                up_angle, mode = float("nan"), "unknown"
-                if ups.get(s["image_id"]):
-                    up = np.mean(ups[s["image_id"]], axis=0)
-                    up /= np.linalg.norm(up)
-                    tilt = np.degrees(np.arccos(np.clip(axis @ up, -1.0, 1.0)))
-                    mode = "lying" if tilt > LYING_ANGLE_DEG else "standing"
+                up = image_up(ups.get(s["image_id"], []))
+                mode = axis_mode(s["R"][:, 1].double().numpy(), up)
+                up_angle = float("nan")
+                if up is not None:
                     predicted = R_pred[:, 1].double().numpy()
                     up_angle = float(np.degrees(np.arccos(np.clip(predicted @ up, -1.0, 1.0))))
                 error = float(

@@ -35,22 +35,32 @@ def _axis(srt: np.ndarray) -> np.ndarray:
     return axis / np.linalg.norm(axis)
 
 
+def image_up(standing_axes: list[np.ndarray]) -> np.ndarray | None:
+    """An image's up direction (unit, camera frame): the mean axis of its objects of the
+    categories that always stand; None without one."""
+    if not standing_axes:
+        return None
+    up = np.mean(standing_axes, axis=0)
+    return up / np.linalg.norm(up)
+
+
+def axis_mode(axis: np.ndarray, up: np.ndarray | None) -> str:
+    """``lying`` where the unit ``axis`` is more than `LYING_ANGLE_DEG` from ``up``, else
+    ``standing``; ``unknown`` without an up direction."""
+    if up is None:
+        return "unknown"
+    angle = np.degrees(np.arccos(np.clip(float(axis @ up), -1.0, 1.0)))
+    return "lying" if angle > LYING_ANGLE_DEG else "standing"
+
+
 def image_modes(class_ids: np.ndarray, gt_srts: np.ndarray) -> list[str]:
     """``standing`` / ``lying`` / ``unknown`` for each ground-truth object of one image."""
     names = [NOCS_CATEGORIES[int(c) - 1] for c in class_ids]
-    up = [_axis(m) for m, n in zip(gt_srts, names, strict=True) if n in ALWAYS_STANDING]
-    reference = np.mean(up, axis=0) if up else None
-    modes = []
-    for srt, name in zip(gt_srts, names, strict=True):
-        if name in ALWAYS_STANDING:
-            modes.append("standing")
-        elif reference is None:
-            modes.append("unknown")
-        else:
-            cosine = float(_axis(srt) @ reference) / float(np.linalg.norm(reference))
-            angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
-            modes.append("lying" if angle > LYING_ANGLE_DEG else "standing")
-    return modes
+    up = image_up([_axis(m) for m, n in zip(gt_srts, names, strict=True) if n in ALWAYS_STANDING])
+    return [
+        "standing" if name in ALWAYS_STANDING else axis_mode(_axis(srt), up)
+        for srt, name in zip(gt_srts, names, strict=True)
+    ]
 
 
 def collect(folder: Path) -> dict[tuple[str, str], list[float]]:
