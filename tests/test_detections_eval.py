@@ -352,6 +352,21 @@ def _nocs_checkpoint(root: Path, path: Path) -> Path:
     return write_untrained_checkpoint(path, _nocs_training_config(root), NOCS_CATEGORIES)
 
 
+def _evaluate_on_detections(root: Path, tmp_path: Path):
+    """``glissando evaluate`` of an untrained NOCS checkpoint on ``real_test`` with
+    ``--detections`` and no path (the distributed detections' place under the root): returns
+    the checkpoint, the command's arguments before ``--out``, the output folder and its
+    metrics."""
+    from glissando.cli import main
+
+    checkpoint = _nocs_checkpoint(root, tmp_path / "model.ckpt")
+    out = tmp_path / "eval"
+    quick = ["--train-split", "none", "--no-occlusion", "--no-figures"]
+    args = ["evaluate", str(checkpoint), "--data", str(root), "--split", "real_test", *quick]
+    assert main([*args, "--out", str(out), "--detections"]) == 0
+    return checkpoint, args, out, json.loads((out / "metrics.json").read_text())
+
+
 @pytest.mark.slow
 def test_evaluate_on_detections_matches_nocs_eval(real_test, tmp_path):
     from glissando.cli import main
@@ -359,13 +374,7 @@ def test_evaluate_on_detections_matches_nocs_eval(real_test, tmp_path):
     from glissando.weights import load_training_checkpoint
 
     root, _, _, detections = real_test
-    checkpoint = _nocs_checkpoint(root, tmp_path / "model.ckpt")
-    out = tmp_path / "eval"
-    quick = ["--train-split", "none", "--no-occlusion", "--no-figures"]
-    args = ["evaluate", str(checkpoint), "--data", str(root), "--split", "real_test", *quick]
-    # --detections without a path: the distributed detections' place under the root.
-    assert main([*args, "--out", str(out), "--detections"]) == 0
-    metrics = json.loads((out / "metrics.json").read_text())
+    checkpoint, args, out, metrics = _evaluate_on_detections(root, tmp_path)
     section = metrics["detections"]
     assert section["source"] == str(root / "mrcnn_results/real_test")
     assert section["format"] == "mrcnn_pickle" and section["detections"] == 4
@@ -405,16 +414,10 @@ def test_evaluate_on_detections_matches_nocs_eval(real_test, tmp_path):
 
 @pytest.mark.slow
 def test_evaluate_on_detections_predicts_every_detection_given(real_test_wide, tmp_path):
-    from glissando.cli import main
     from glissando.evaluation.detections import NOT_EVALUATED_NO_TRUTH
 
     root, _, _, detections = real_test_wide
-    checkpoint = _nocs_checkpoint(root, tmp_path / "model.ckpt")
-    out = tmp_path / "eval"
-    quick = ["--train-split", "none", "--no-occlusion", "--no-figures"]
-    args = ["evaluate", str(checkpoint), "--data", str(root), "--split", "real_test", *quick]
-    assert main([*args, "--out", str(out), "--detections"]) == 0
-    metrics = json.loads((out / "metrics.json").read_text())
+    _, _, out, metrics = _evaluate_on_detections(root, tmp_path)
     # The ground-truth-mask protocol keeps the image with the wide box: all 4 objects.
     assert metrics["summary"]["objects"] == 4
     assert metrics["summary"]["dropped"] == {} and metrics["summary"]["problems"] == []
