@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from _synth_fixture import tiny_data_root, tiny_overrides
 from glissando.evaluation.baseline import (
@@ -394,3 +395,33 @@ def test_evaluate_exits_2_when_samples_were_skipped(tmp_path, capsys, monkeypatc
     err = capsys.readouterr().err
     assert "3 sample(s) could not be read and were skipped" in err and "the 17 evaluated" in err
     assert (out / "metrics.json").is_file()  # the report of the rest is there
+
+
+@pytest.mark.parametrize("count", [2, 5, 9])
+def test_the_medoid_is_that_of_the_full_pairwise_matrix(count):
+    from glissando.ops import chamfer_distance_naive
+
+    rng = np.random.default_rng(count)
+    clouds = [
+        (rng.normal(0, 0.1, (40, 3)) * rng.uniform(0.5, 1.5, 3)).astype(np.float32)
+        for _ in range(count)
+    ]
+    R = [np.eye(3)] * count
+    t = [np.array([0.0, 0.0, 0.6])] * count
+    baseline = CategoryMeanBaseline().fit(
+        _FakeDataset(clouds, ["can"] * count, R, t, [0.2] * count)
+    )
+    stack = torch.from_numpy(np.stack(clouds))
+    full = torch.stack(
+        [
+            torch.stack(
+                [
+                    chamfer_distance_naive(stack[i : i + 1], stack[j : j + 1])[0]
+                    for j in range(count)
+                ]
+            )
+            for i in range(count)
+        ]
+    )
+    expected = clouds[int(full.sum(dim=1).argmin())]
+    np.testing.assert_array_equal(baseline.shapes["can"], expected)

@@ -107,10 +107,14 @@ class CategoryMeanBaseline:
             if n == 1:
                 self.shapes[category] = stack[0].numpy()
                 continue
-            # Pairwise Chamfer (symmetric), then the instance with the lowest mean to the others.
-            a = stack.repeat_interleave(n, dim=0)
-            b = stack.repeat(n, 1, 1)
-            pairwise = ops.chamfer_distance(a, b).reshape(n, n).numpy()
+            # Pairwise Chamfer, then the instance with the lowest mean to the others. Chamfer is
+            # symmetric (the same two terms summed in either order), so only the pairs i < j are
+            # computed: half the work, the same matrix.
+            first, second = torch.triu_indices(n, n, offset=1)
+            pairwise = np.zeros((n, n), dtype=np.float32)
+            upper = ops.chamfer_distance(stack[first], stack[second]).numpy()
+            pairwise[first.numpy(), second.numpy()] = upper
+            pairwise[second.numpy(), first.numpy()] = upper
             self.shapes[category] = stack[int(np.argmin(pairwise.sum(axis=1)))].numpy()
         return self
 
