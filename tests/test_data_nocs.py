@@ -498,3 +498,59 @@ def test_cached_windows_reach_every_jittered_box(fixture_root, tmp_path):
             torch.testing.assert_close(
                 cached[index]["image"], plain[index]["image"], atol=1e-6, rtol=0
             )
+
+
+def _nocs_reprojection_px(sample) -> np.ndarray:
+    """Pixel distance between each visible pixel's centre and the projection of its NOCS-map
+    point posed by the sample's label (``s R x + t``, ``K_crop``)."""
+    mask = sample["mask"].numpy() > 0.5
+    rows, cols = np.nonzero(mask)
+    points = sample["nocs"].numpy()[:, rows, cols].T.astype(np.float64)
+    cam = float(sample["s"]) * points @ sample["R"].numpy().T + sample["t"].numpy()
+    uvw = cam @ sample["K_crop"].numpy().astype(np.float64).T
+    return np.linalg.norm(uvw[:, :2] / uvw[:, 2:] - np.stack([cols, rows], 1), axis=1)
+
+
+@pytest.mark.parametrize("split", ["camera_train", "real_train"])
+def test_nocs_maps_land_on_their_pixels_under_the_label(fixture_root, tmp_path, split):
+    root, _ = fixture_root
+    dataset = NOCSDataset(root, split, cache=tmp_path, n_points=0, image_size=64, nocs_maps=True)
+    plain = NOCSDataset(root, split, cache=tmp_path, n_points=0, image_size=64)
+    assert "nocs" not in plain[0]
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        assert sample["nocs"].shape == (3, 64, 64) and sample["nocs"].dtype == torch.float32
+        mask = sample["mask"].numpy() > 0.5
+        assert np.all(sample["nocs"].numpy()[:, ~mask] == 0)
+        # Centred coordinates of a unit-diagonal shape.
+        assert np.abs(sample["nocs"].numpy()).max() <= 0.5
+        # 8-bit maps of 64-pixel crops: well within a pixel (a wrong frame, flip or offset
+        # would be off by many pixels).
+        assert np.median(_nocs_reprojection_px(sample)) < 0.5, (split, i)
+
+
+def test_nocs_maps_are_the_same_from_the_window_cache(fixture_root, tmp_path):
+    root, _ = fixture_root
+    options = dict(cache=tmp_path, n_points=0, image_size=48, nocs_maps=True, augment=True)
+    cached = NOCSDataset(root, "camera_train", cache_windows=True, **options)
+    direct = NOCSDataset(root, "camera_train", **options)
+    for epoch in (0, 3):
+        cached.set_epoch(epoch)
+        direct.set_epoch(epoch)
+        for i in range(len(direct)):
+            torch.testing.assert_close(cached[i]["nocs"], direct[i]["nocs"], rtol=0, atol=0)
+    batch = collate([direct[0], direct[1]])
+    assert batch["nocs"].shape == (2, 3, 48, 48)
+
+
+def test_a_frame_without_its_nocs_map_is_a_bad_sample_naming_the_file(fixture_root, tmp_path):
+    root, _ = fixture_root
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    dataset = NOCSDataset(copy, "camera_train", cache=tmp_path, n_points=0, nocs_maps=True)
+    first = [i for i, r in enumerate(dataset.records) if r["image"].endswith("00000/0000")]
+    assert first
+    # Gone after indexing (CAMERA's index reads the maps; REAL275 test's comes from gts).
+    (copy / "CAMERA/train/00000/0000_coord.png").unlink()
+    with pytest.raises(SampleError, match="0000_coord.png"):
+        dataset[first[0]]

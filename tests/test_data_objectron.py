@@ -113,6 +113,7 @@ def test_splits_categories_and_refused_options(records, tmp_path):
         {"mask_background": True},
         {"augment": True},
         {"cache_windows": True},
+        {"nocs_maps": True},
     ):
         name = next(iter(option))
         with pytest.raises(UserError, match=f"cannot honour {name}="):

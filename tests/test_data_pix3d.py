@@ -128,6 +128,8 @@ def test_builder_refuses_options_it_cannot_honour(pix3d_root):
         build_dataset("pix3d", pix3d_root, "all", DatasetOptions(augment=True))
     with pytest.raises(UserError, match="cache_windows"):
         build_dataset("pix3d", pix3d_root, "all", DatasetOptions(cache_windows=True))
+    with pytest.raises(UserError, match=r"nocs_maps=True \(config key model.nocs_head\)"):
+        build_dataset("pix3d", pix3d_root, "all", DatasetOptions(nocs_maps=True))
     occluded = build_dataset("pix3d", pix3d_root, "all", DatasetOptions(occlusion="top"))
     plain = build_dataset("pix3d", pix3d_root, "all", DatasetOptions())
     a, b = occluded[0], plain[0]

@@ -22,6 +22,11 @@
   the evaluation compares by that axis (:func:`glissando.categories.rotation_symmetric`: bottle,
   bowl, can, and mugs whose handle is hidden), so the loss ignores exactly what the metric
   ignores; the pose term is then the translation error alone.
+* ``w_nocs * L_nocs`` (ours; :func:`nocs_map_loss`, with ``model.nocs_head``): the mean
+  distance between the predicted and the true canonical point of every visible object pixel
+  (NOCS units, the shape's diagonal = 1), under the same rule: where the evaluation compares by
+  the symmetry axis, only what a spin about it keeps (the height along +y and the distance from
+  the axis) is compared.
 
 Every term is returned per sample ``(B,)`` and as the batch mean, so callers can log and weight
 them separately. All terms are computed in float32, also under autocast (``precision:
@@ -82,6 +87,8 @@ class LossConfig:
     rotation_loss: str = "per_point"
     # rotation_loss="axes" only: weight of the rotation term (chord lengths of unit axes, ~rad).
     w_rotation: float = 1.0
+    # Dense NOCS-map term (needs model.nocs_head and the dataset's NOCS maps).
+    w_nocs: float = 0.0
 
     def __post_init__(self):
         if self.rotation_loss not in ROTATION_LOSSES:
@@ -119,6 +126,7 @@ class LossConfig:
             "w_category",
             "rotation_weight",
             "w_rotation",
+            "w_nocs",
         ):
             value = getattr(self, name)
             # Not a bool: true was taken as the weight 1.
@@ -308,6 +316,70 @@ def symmetry_aware_rotation_loss_naive(R_pred, R_gt, axis_only) -> torch.Tensor:
     return torch.stack(out)
 
 
+def _nocs_pixel_distances(pred: torch.Tensor, target: torch.Tensor, axis_only) -> torch.Tensor:
+    """``(B, H, W)`` distances between ``(B, 3, H, W)`` canonical maps; for ``axis_only``
+    samples between ``(r, y)`` pairs, ``r = sqrt(x^2 + z^2)`` (invariant to a spin about +y)."""
+    full = torch.sqrt((pred - target).pow(2).sum(dim=1) + 1e-12)
+    radius_pred = torch.sqrt(pred[:, 0].pow(2) + pred[:, 2].pow(2) + 1e-12)
+    radius_true = torch.sqrt(target[:, 0].pow(2) + target[:, 2].pow(2) + 1e-12)
+    spin_free = torch.sqrt(
+        (radius_pred - radius_true).pow(2) + (pred[:, 1] - target[:, 1]).pow(2) + 1e-12
+    )
+    return torch.where(axis_only.to(torch.bool)[:, None, None], spin_free, full)
+
+
+def nocs_map_loss(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, axis_only: torch.Tensor
+) -> torch.Tensor:
+    """Dense NOCS-map term: ``(B,)``, the mean over each crop's visible object pixels of the
+    distance between predicted and true centred canonical points (NOCS units: the shape's
+    bbox diagonal is 1); 0 for a crop without visible pixels.
+
+    Args:
+        pred: ``(B, 3, H, W)`` the network's map (`GlissandoOutput.nocs_map`).
+        target: ``(B, 3, H, W)`` the dataset's ``nocs`` (``coord - 0.5``).
+        mask: ``(B, H, W)`` the visible mask, 1 on the object (any value > 0.5 counts).
+        axis_only: ``(B,)`` bool, the rotations the evaluation compares by the symmetry axis
+            (:func:`glissando.categories.rotation_symmetric`): their coordinates are compared
+            as ``(sqrt(x^2 + z^2), y)``, what every spin about canonical +y leaves unchanged,
+            so the term asks nothing of the spin that the rotation term does not.
+
+    Distances are not squared (bounded gradients, as the pose terms); a tiny epsilon inside the
+    square roots keeps the gradient finite where they vanish.
+    """
+    if pred.dim() != 4 or pred.shape[1] != 3:
+        raise ValueError(f"pred must have shape (B, 3, H, W), got {tuple(pred.shape)}")
+    B, _, H, W = pred.shape
+    if tuple(target.shape) != (B, 3, H, W):
+        raise ValueError(f"target must have shape {(B, 3, H, W)}, got {tuple(target.shape)}")
+    if tuple(mask.shape) != (B, H, W):
+        raise ValueError(f"mask must have shape {(B, H, W)}, got {tuple(mask.shape)}")
+    if tuple(axis_only.shape) != (B,):
+        raise ValueError(f"axis_only must have shape ({B},), got {tuple(axis_only.shape)}")
+    weights = (mask > 0.5).to(pred.dtype)
+    distances = _nocs_pixel_distances(pred, target, axis_only)
+    count = weights.sum(dim=(1, 2))
+    return (distances * weights).sum(dim=(1, 2)) / count.clamp(min=1.0)
+
+
+def nocs_map_loss_naive(pred, target, mask, axis_only) -> torch.Tensor:
+    """Loop twin of :func:`nocs_map_loss` (one pixel at a time)."""
+    out = []
+    for b in range(pred.shape[0]):
+        terms = []
+        for i in range(pred.shape[2]):
+            for j in range(pred.shape[3]):
+                if mask[b, i, j] <= 0.5:
+                    continue
+                p, t = pred[b, :, i, j], target[b, :, i, j]
+                if bool(axis_only[b]):
+                    p = torch.stack([torch.sqrt(p[0] ** 2 + p[2] ** 2 + 1e-12), p[1]])
+                    t = torch.stack([torch.sqrt(t[0] ** 2 + t[2] ** 2 + 1e-12), t[1]])
+                terms.append(torch.sqrt(((p - t) ** 2).sum() + 1e-12))
+        out.append(torch.stack(terms).mean() if terms else 0.0 * pred[b].sum())
+    return torch.stack(out)
+
+
 def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     """KL(N(mu, exp(logvar)) || N(0, I)) averaged over latent dimensions: ``(B,)``.
 
@@ -413,7 +485,8 @@ def glissando_loss(
         dict of scalar tensors: ``loss`` (weighted total), ``shape``, ``kld``, ``pose`` (metres;
         the translation alone with ``rotation_loss="axes"``), ``scale`` (log units),
         ``category`` (cross-entropy, nats; 0 when off), ``rotation`` (chord lengths; 0 unless
-        ``rotation_loss="axes"``); each term is the batch mean, unweighted.
+        ``rotation_loss="axes"``), ``nocs`` (NOCS units; 0 unless ``w_nocs > 0``); each term
+        is the batch mean, unweighted.
     """
     # Autocast off: its lower-precision op list (matmul, bmm, baddbmm, ...) would otherwise
     # compute the pose term's posed points and the Chamfer candidates in bf16 / fp16.
@@ -477,6 +550,23 @@ def _glissando_loss_float32(
     terms["category"] = zero
     if config.w_category > 0:
         terms["category"] = category_loss(output.category_logits, batch.get("category_id"))
+    terms["nocs"] = zero
+    if config.w_nocs > 0:
+        nocs_map = getattr(output, "nocs_map", None)
+        if nocs_map is None:
+            raise ValueError("loss.w_nocs > 0 needs the model's NOCS head: set model.nocs_head")
+        for key in ("nocs", "mask"):
+            if key not in batch:
+                raise ValueError(
+                    f"loss.w_nocs > 0 needs {key!r} in the batch (a NOCS dataset's maps, "
+                    "loaded for models with model.nocs_head)"
+                )
+        terms["nocs"] = nocs_map_loss(
+            nocs_map.float(),
+            batch["nocs"].float(),
+            batch["mask"].float(),
+            _compared_by_axis(batch, config.symmetry, R_gt),
+        ).mean()
     total = (
         config.w_shape * terms["shape"]
         + config.w_kld * terms["kld"]
@@ -484,5 +574,6 @@ def _glissando_loss_float32(
         + config.w_scale * terms["scale"]
         + config.w_category * terms["category"]
         + config.w_rotation * terms["rotation"]
+        + config.w_nocs * terms["nocs"]
     )
     return {"loss": total, **terms}

@@ -111,7 +111,13 @@ def read_coord(path: str | Path) -> np.ndarray:
     The PNG stores ``1 - z``: this undoes it (``c_z = 1 - png_z / 255``). The centred canonical
     point of a pixel is the returned value minus 0.5. Background pixels hold junk: apply a mask.
     """
-    array = read_image_array(path)
+    return decode_coord(read_image_array(path), path)
+
+
+def decode_coord(array: np.ndarray, path: str | Path) -> np.ndarray:
+    """A decoded NOCS-map PNG (or a window of one), ``(h, w, 3 or 4) uint8`` -> ``(h, w, 3)
+    float32`` in [0, 1], channels x, y, z, with the PNG's ``1 - z`` undone (`read_coord`);
+    ``path`` names the file in the error."""
     if array.ndim != 3 or array.shape[2] < 3 or array.dtype != np.uint8:
         raise SampleError(f"{path}: coord map has shape {array.shape} dtype {array.dtype}")
     coord = array[:, :, :3].astype(np.float32) / np.float32(255.0)

@@ -67,6 +67,7 @@ from glissando.data.crops import (
     window_bounds,
 )
 from glissando.data.io import (
+    decode_coord,
     open_image,
     read_vector_file,
 )
@@ -116,6 +117,10 @@ class NOCSDataset(Dataset):
             grows to ~4 bytes per window pixel, about (1 + 3 * box_jitter)^2 crop boxes per
             object and DataLoader worker (the demo's 5,500 objects: ~0.5 GB); for small sets
             trained for many epochs, off by default.
+        nocs_maps: add ``nocs`` ``(3, H, W)`` float32, the crop of the frame's NOCS map
+            (``<image>_coord.png``) as centred canonical coordinates ``coord - 0.5`` (nearest
+            pixel, like the mask), 0 outside the object's visible mask: the dense target of
+            ``GlissandoConfig.nocs_head``. A frame without a coord PNG is a bad sample.
     """
 
     #: The dataset's categories in id order (``category_id`` k names entry k - 1).
@@ -145,6 +150,7 @@ class NOCSDataset(Dataset):
         progress: bool = True,
         seed: int = 0,
         cache_windows: bool = False,
+        nocs_maps: bool = False,
     ):
         occlusion = check_occlusion(occlusion)
         self.occlusion_on = check_occlusion_frame(occlusion_on)
@@ -183,9 +189,10 @@ class NOCSDataset(Dataset):
         # model and worker, then reused (the dominant cost of a sample otherwise).
         self._hierarchies: dict[str, dict[str, list]] = {}
         self.cache_windows = bool(cache_windows)
-        # index -> (colour window as decoded, instance mask window (bool), window origin (x, y),
-        # frame size (W, H)).
-        self._windows: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.nocs_maps = bool(nocs_maps)
+        # index -> (colour window as decoded, instance mask window (bool), NOCS-map window as
+        # decoded (uint8) or None, window origin (x, y), frame size (W, H)).
+        self._windows: dict[int, tuple] = {}
         index = build_index(
             root,
             split,
@@ -256,9 +263,9 @@ class NOCSDataset(Dataset):
             )
         return self._points[key]
 
-    @staticmethod
-    def _decode(base: Path):
-        """The decoded colour and mask PNGs of a frame (PIL images), checked to agree."""
+    def _decode(self, base: Path):
+        """The decoded colour, mask and (with ``nocs_maps``, else None) coord PNGs of a frame
+        (PIL images), checked to agree in size."""
         color = open_image(f"{base}_color.png")
         if color.mode not in ("RGB", "RGBA", "L"):
             color = color.convert("RGB")
@@ -267,7 +274,15 @@ class NOCSDataset(Dataset):
             raise SampleError(
                 f"{base}_color.png: size {color.size} differs from the mask's {mask.size}"
             )
-        return color, mask
+        coord = None
+        if self.nocs_maps:
+            coord = open_image(f"{base}_coord.png")
+            if coord.size != color.size:
+                raise SampleError(
+                    f"{base}_coord.png: size {coord.size} differs from the colour image's "
+                    f"{color.size}"
+                )
+        return color, mask, coord
 
     @staticmethod
     def _instance_pixels(mask_window: np.ndarray, record: dict[str, Any]) -> np.ndarray:
@@ -276,13 +291,14 @@ class NOCSDataset(Dataset):
         return mask_window == record["instance_id"]
 
     def _cached_window(self, index: int, record: dict[str, Any], crop_box: np.ndarray):
-        """(colour window, instance-mask window, ``crop_box`` in window coordinates) from the
+        """(colour window, instance-mask window, NOCS-map window or None, ``crop_box`` in window
+        coordinates, frame size) from the
         per-object cache, decoding the frame on first use. The cached window covers every box
         that `jitter_box` can make of the unjittered crop box (centre shift <= jitter x side,
         half side <= (1 + jitter) x side / 2), plus the 2-3 pixels `crop_window` adds; where it is
         clipped by the frame, the sampler's zero padding is the same as outside the frame."""
         if index not in self._windows:
-            color, mask = self._decode(self.root / record["image"])
+            color, mask, coord = self._decode(self.root / record["image"])
             reach = geometry.square_box(np.asarray(record["box"], np.float64), self.margin)
             grow = (1.5 * self.box_jitter if self.augment else 0.0) * (reach[2] - reach[0]) + 1.0
             reach = reach + np.array([-grow, -grow, grow, grow])
@@ -290,12 +306,27 @@ class NOCSDataset(Dataset):
             region = (c0, r0, max(c1, c0 + 1), max(r1, r0 + 1))
             color_window = np.asarray(color.crop(region))
             visible_window = self._instance_pixels(np.asarray(mask.crop(region)), record)
+            coord_window = None if coord is None else np.asarray(coord.crop(region))
             origin = np.array([c0, r0, c0, r0], float)
-            self._windows[index] = (color_window, visible_window, origin, color.size)
-        color_window, visible_window, origin, frame_size = self._windows[index]
+            self._windows[index] = (color_window, visible_window, coord_window, origin, color.size)
+        color_window, visible_window, coord_window, origin, frame_size = self._windows[index]
         window, shifted = crop_window(color_window, crop_box - origin)
         visible, _ = crop_window(visible_window, crop_box - origin)
-        return window, visible, shifted, frame_size
+        coord = None if coord_window is None else crop_window(coord_window, crop_box - origin)[0]
+        return window, visible, coord, shifted, frame_size
+
+    @staticmethod
+    def _nocs_crop(coord_window: np.ndarray, shifted: np.ndarray, size, base: Path) -> np.ndarray:
+        """``(3, H, W)`` float32 centred canonical coordinates of the crop (every pixel; the
+        caller zeroes those off the visible mask). Sampled at the nearest pixel, as the mask is,
+        so that no coordinate is blended with the background's or another object's; mask and
+        map come from the same window and box, so they agree pixel for pixel."""
+        if coord_window.ndim != 3:  # an empty window (box outside the frame)
+            coord_window = np.zeros((1, 1, 3), np.uint8)
+        coord = decode_coord(coord_window, f"{base}_coord.png") - np.float32(0.5)
+        return np.ascontiguousarray(
+            geometry.crop_and_resize(coord, shifted, size, order=0).transpose(2, 0, 1)
+        )
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         import torch
@@ -309,17 +340,18 @@ class NOCSDataset(Dataset):
             crop_box = jitter_box(crop_box, rng, self.box_jitter)
         size = (self.image_size, self.image_size)
         if self.cache_windows:
-            window, visible_window, shifted, frame_size = self._cached_window(
+            window, visible_window, coord_window, shifted, frame_size = self._cached_window(
                 index, record, crop_box
             )
         else:
-            color, mask = self._decode(base)
+            color, mask, coord = self._decode(base)
             frame_size = color.size
             # Only the window around the crop box is converted from the decoded PNGs (fast
             # path); the result equals geometry.crop_and_resize on the full frame (tested).
             window, shifted = pil_window(color, crop_box)
             mask_window, _ = pil_window(mask, crop_box)
             visible_window = self._instance_pixels(mask_window, record)
+            coord_window = None if coord is None else pil_window(coord, crop_box)[0]
         image = color_window_to_crop(window, shifted, size, f"{base}_color.png")
         visible = geometry.crop_and_resize(
             visible_window.astype(np.float32), shifted, size, order=0
@@ -344,6 +376,9 @@ class NOCSDataset(Dataset):
             "crop_box": torch.from_numpy(np.asarray(crop_box, dtype=np.float32)),
             "mask": torch.from_numpy(visible),
         }
+        if coord_window is not None:
+            nocs = self._nocs_crop(coord_window, shifted, size, base) * visible[None]
+            sample["nocs"] = torch.from_numpy(nocs)
         if self.n_points:
             points = self.points_of(record)
             sample["points"] = torch.from_numpy(points)
@@ -372,4 +407,5 @@ def build_nocs_dataset(root: Path, split: str, options: DatasetOptions) -> NOCSD
         occlusion_on=options.occlusion_on,
         cache_windows=options.cache_windows,
         spd_filter=options.training_filters,
+        nocs_maps=options.nocs_maps,
     )

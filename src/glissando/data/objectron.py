@@ -421,6 +421,8 @@ def build_objectron_dataset(root: Path, split: str, options: DatasetOptions) -> 
             "augment": "the Objectron loader has no augmentation; set data.augment=false",
             "cache_windows": "only the NOCS loader caches decoded windows; set "
             "data.cache_windows=false",
+            "nocs_maps": "Objectron has no NOCS maps to train a dense head on; set "
+            "model.nocs_head=false",
         },
     )
     split_record_files(root, split)

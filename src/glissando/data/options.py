@@ -24,6 +24,7 @@ CONFIG_KEYS = {
     "mask_background": "model.input_masked",
     "hierarchy": "data.hierarchy_in_workers",
     "cache_windows": "data.cache_windows",
+    "nocs_maps": "model.nocs_head",
 }
 
 
@@ -50,6 +51,8 @@ class DatasetOptions:
             the official NOCS evaluation scores every visible ground-truth object. Pix3D and
             Objectron have no such filters (what they leave out are bad samples), so either
             value is honoured there.
+        nocs_maps: add each crop's dense NOCS map (``nocs``, the target of
+            ``GlissandoConfig.nocs_head``; NOCS only: Pix3D and Objectron have none).
     """
 
     image_size: tuple[int, int] | None = None
@@ -62,6 +65,7 @@ class DatasetOptions:
     hierarchy: Mapping[str, Any] | None = None
     cache_windows: bool = False
     training_filters: bool = True
+    nocs_maps: bool = False
 
     def requested(self) -> dict[str, Any]:
         """The options that differ from their defaults (what the caller asks for)."""

@@ -399,6 +399,8 @@ def build_pix3d_dataset(root: Path, split: str, options: DatasetOptions) -> Pix3
             "augment": "the Pix3D loader has no augmentation; set data.augment=false",
             "cache_windows": "only the NOCS loader caches decoded windows; set "
             "data.cache_windows=false",
+            "nocs_maps": "Pix3D has no NOCS maps to train a dense head on; set "
+            "model.nocs_head=false",
         },
     )
     split_file(root, split)

@@ -20,6 +20,8 @@ key                 type / shape           meaning
 ``crop_box``        float32 (4,)           crop box x0, y0, x1, y1, full-image pixel edges
 ``mask``            float32 (H, W)         visible-mask crop, 1 on the object
 ``hierarchy``       dict (optional)        ``{"fps": [(n_i,)], "group": [(n_i, k_i)]}`` int64
+``nocs``            float32 (3, H, W)      (optional, NOCS ``nocs_maps``) centred canonical
+                                           coordinates per pixel, 0 off the visible mask
 ==================  =====================  ==================================================
 
 With the pose, ``x_cam = s * R @ x_can + t`` and projecting ``x_cam`` with ``K_crop`` lands on
@@ -41,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-TENSOR_KEYS = ("image", "K_crop", "points", "R", "t", "s", "crop_box", "mask")
+TENSOR_KEYS = ("image", "K_crop", "points", "R", "t", "s", "crop_box", "mask", "nocs")
 STRING_KEYS = ("category", "instance_id", "image_id")
 SCALAR_KEYS = ("category_id", "symmetric", "handle_visible")
 

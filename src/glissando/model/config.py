@@ -178,6 +178,13 @@ class GlissandoConfig:
     # category-mean size and crop translation. Needs the category (num_categories > 0): the
     # given one with category_input, else the category head's probabilities mix the means.
     pose_prior: bool = False
+    # Beyond the paper: a dense head on Feature 4 (full resolution) that predicts every pixel's
+    # centred canonical coordinates (the NOCS map of NOCS and DMSR), trained on the crops of the
+    # dataset's `_coord.png` maps by loss.w_nocs: a target at every object pixel, where the
+    # rotation alone is one target per crop. nocs_to_pose: the pose and scale heads also read
+    # the predicted map, pooled like their features (needs pose_head="image").
+    nocs_head: bool = False
+    nocs_to_pose: bool = False
     # Initial biases so training starts sane: object diagonal (m) and the crop-invariant depth
     # z * S / f (metres), roughly the metric width of the crop at the object: ~object size *
     # crop margin (0.25 m: a 0.2 m object in a crop 1.25x its size; NOCS camera: depth ~0.6 m).
@@ -323,6 +330,12 @@ class GlissandoConfig:
             raise UserError(
                 "GlissandoConfig.axis_bins classifies the axis of rotation_repr='axis_twist' "
                 f"only, got rotation_repr={self.rotation_repr!r} (set axis_bins to 0)"
+            )
+        if self.nocs_to_pose and not (self.nocs_head and self.pose_head == "image"):
+            raise UserError(
+                "GlissandoConfig.nocs_to_pose feeds the NOCS head's map to the image pose head: "
+                f"it needs nocs_head=True and pose_head='image', got nocs_head={self.nocs_head}, "
+                f"pose_head={self.pose_head!r}"
             )
         if self.image_pose_source not in IMAGE_POSE_SOURCES:
             raise UserError(

@@ -29,6 +29,7 @@ from torch import nn
 from glissando.model.config import GlissandoConfig
 from glissando.model.decoder import PointDecoder
 from glissando.model.heads import (
+    NOCSHead,
     PoseHeads,
     ScaleHead,
     decode_axis_twist,
@@ -66,7 +67,9 @@ class GlissandoOutput(NamedTuple):
       from the head's frame to the camera's (the viewing ray's with ``rotation_frame=
       "allocentric"``, else None: the identity); the loss reads the spin's target through it;
     - ``axis_logits (B, axis_bins)``, ``axis_residuals (B, axis_bins, 3)``: the axis classifier
-      of ``axis_bins > 0`` (head frame; `glissando.model.heads.axis_bin_directions`), else None.
+      of ``axis_bins > 0`` (head frame; `glissando.model.heads.axis_bin_directions`), else None;
+    - ``nocs_map (B, 3, H, W)``: each crop pixel's predicted centred canonical point with
+      `GlissandoConfig.nocs_head` (meaningful on the object's pixels only), else None.
     """
 
     points: torch.Tensor
@@ -82,6 +85,7 @@ class GlissandoOutput(NamedTuple):
     head_to_camera: torch.Tensor | None = None
     axis_logits: torch.Tensor | None = None
     axis_residuals: torch.Tensor | None = None
+    nocs_map: torch.Tensor | None = None
 
 
 def predicted_category_ids(category_logits: torch.Tensor) -> torch.Tensor:
@@ -172,12 +176,21 @@ class GlissandoNet(nn.Module):
                 config.latent_dim, config.sa_mlps, config.sa_radii, extra, norm_layer
             )
 
+        self.nocs_head: NOCSHead | None = None
+        if config.nocs_head:
+            # On Feature 4 (stride 1, c channels): one coordinate triple per input pixel.
+            channels = config.unet_base_channels
+            self.nocs_head = NOCSHead(
+                channels, max(16, 2 * channels), image_norm_layer or norm_layer
+            )
         if config.pose_head == "image":
             pose_channels = (
                 self.unet.bottleneck_channels
                 if config.image_pose_source == "bottleneck"
                 else feature_channels[0]
             )
+            if config.nocs_to_pose:
+                pose_channels += 3
             pose_in = pose_channels * config.image_pose_pool**2
             self.image_pose_pool = AdaptiveAvgPool2d(config.image_pose_pool)
         else:
@@ -247,6 +260,8 @@ class GlissandoNet(nn.Module):
             self.pose_heads.reset_output_layers()
         if self.scale_head is not None:
             self.scale_head.reset_output_layers()
+        if self.nocs_head is not None:
+            self.nocs_head.reset_output_layers()
         if self.category_head is not None:
             # Near-uniform initial class probabilities (cross-entropy starts at log C).
             nn.init.normal_(self.category_head.weight, 0.0, 0.01)
@@ -463,9 +478,15 @@ class GlissandoNet(nn.Module):
             mix = category_weights @ self.category_templates.flatten(1)
             points_pred = points_pred + mix.view_as(points_pred)
 
+        nocs_map = None
+        if self.nocs_head is not None:
+            nocs_map = self.nocs_head(unet.features[3])
         if self.image_pose_pool is not None:
             source = unet.bottleneck if cfg.image_pose_source == "bottleneck" else unet.features[0]
-            pose_features = torch.flatten(self.image_pose_pool(source), 1)
+            pooled = self.image_pose_pool(source)
+            if cfg.nocs_to_pose:
+                pooled = torch.cat([pooled, self.image_pose_pool(nocs_map)], dim=1)
+            pose_features = torch.flatten(pooled, 1)
         else:
             pose_features = hidden
         from glissando.geometry import matrix_to_quaternion, quaternion_to_matrix
@@ -524,6 +545,7 @@ class GlissandoNet(nn.Module):
             head_to_camera=head_to_camera,
             axis_logits=axis_logits,
             axis_residuals=axis_residuals,
+            nocs_map=nocs_map,
         )
 
     # ------------------------------------------------------------------------------------------

@@ -393,6 +393,32 @@ class PoseHeads(nn.Module):
         return self.rotation(x), self.translation(x)
 
 
+class NOCSHead(nn.Module):
+    """Dense canonical coordinates (`GlissandoConfig.nocs_head`): a feature map ``(B, C, H,
+    W)`` -> ``(B, 3, H, W)``, each pixel's centred canonical point (NOCS frame, ~[-0.5, 0.5]).
+
+    A 3x3 convolution (``hidden`` channels, norm, ReLU) then a 1x1 one to the three
+    coordinates; the output layer starts at zero, the object's centre, so the untrained map is
+    the constant guess of least squared error for a centred object.
+    """
+
+    def __init__(self, in_channels: int, hidden: int, norm_layer: NormLayer):
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(in_channels, hidden, 3, padding=1, bias=False),
+            norm_layer(hidden),
+            nn.ReLU(inplace=True),
+        )
+        self.out = nn.Conv2d(hidden, 3, 1)
+
+    def reset_output_layers(self) -> None:
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.features(x))
+
+
 class ScaleHead(nn.Module):
     """``(B, in_features)`` -> ``log s`` ``(B,)`` (s = metric bbox diagonal, metres), or its
     residual from the category's mean log scale (``residual``)."""

@@ -70,6 +70,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
         # evaluation's symmetry rule; needs pose_form=decoupled), weighted by w_rotation
         "rotation_loss": "per_point",
         "w_rotation": 1.0,
+        # dense NOCS-map term of model.nocs_head (NOCS datasets: their _coord.png maps)
+        "w_nocs": 0.0,
     },
     "optim": {
         "optimizer": "adam",  # adam | adamw | sgd
@@ -326,13 +328,21 @@ def validate_config(config: dict, source: str = "config") -> dict:
     for section in ("model", "data", "loss", "optim", "trainer"):
         if not isinstance(config.get(section), dict):
             raise UserError(f"{source}: section {section!r} must be a mapping")
-    check_network_size(model_config_from(config["model"], source), source)
+    model_config = model_config_from(config["model"], source)
+    check_network_size(model_config, source)
     from glissando.losses import LossConfig
 
     try:
-        LossConfig(**config["loss"])
+        loss = LossConfig(**config["loss"])
     except (TypeError, ValueError) as err:
         raise UserError(f"{source}: {err}") from err
+    # The dense head and its term go together: a head without the term would never be
+    # trained, the term without the head has nothing to score.
+    if bool(model_config.nocs_head) != (loss.w_nocs > 0):
+        raise UserError(
+            f"{source}: model.nocs_head ({model_config.nocs_head}) and loss.w_nocs "
+            f"({loss.w_nocs}) go together: set both (the head and its weight > 0) or neither"
+        )
     optim = config["optim"]
     if optim["optimizer"] not in ("adam", "adamw", "sgd"):
         raise UserError(

@@ -36,11 +36,19 @@ def world_size(trainer_cfg: Mapping) -> int:
     return devices * int(trainer_cfg["num_nodes"])
 
 
-def dataset_options(data_cfg: Mapping, model_config, training: bool, training_filters: bool = True):
+def dataset_options(
+    data_cfg: Mapping,
+    model_config,
+    training: bool,
+    training_filters: bool = True,
+    targets: bool = False,
+):
     """The :class:`glissando.data.options.DatasetOptions` that a config's ``data`` section and
     its model ask of the loader, for training (``augment`` and the point hierarchy) or not.
     ``training_filters`` (:attr:`DatasetOptions.training_filters`): the loaders' filters of
-    training data; on for training and its validation, off for evaluation.
+    training data; on for training and its validation, off for evaluation. ``targets``: the
+    samples feed the training loss (training and its validation), so they carry what only the
+    loss reads (the dense NOCS maps of ``model.nocs_head``).
 
     ``num_points`` defaults to the model's for datasets with shapes; the hierarchy is computed in
     workers for training models with a point encoder when ``data.hierarchy_in_workers``.
@@ -65,16 +73,22 @@ def dataset_options(data_cfg: Mapping, model_config, training: bool, training_fi
         hierarchy=hierarchy,
         cache_windows=bool(data_cfg["cache_windows"]),
         training_filters=bool(training_filters),
+        nocs_maps=bool(targets and model_config.nocs_head),
     )
 
 
 def build_dataset(
-    data_cfg: Mapping, split: str, model_config, training: bool, training_filters: bool = True
+    data_cfg: Mapping,
+    split: str,
+    model_config,
+    training: bool,
+    training_filters: bool = True,
+    targets: bool = False,
 ):
     """The dataset of one split of a config's ``data`` section, through the registry of
     :mod:`glissando.data.registry` (samples in the schema of docs/internals.md);
-    ``training_filters`` as in :func:`dataset_options`."""
-    options = dataset_options(data_cfg, model_config, training, training_filters)
+    ``training_filters`` and ``targets`` as in :func:`dataset_options`."""
+    options = dataset_options(data_cfg, model_config, training, training_filters, targets)
     return build_registered_dataset(data_cfg["dataset"], data_cfg["root"], split, options)
 
 
@@ -333,7 +347,7 @@ class GlissandoDataModule(pl.LightningDataModule):
     def setup(self, stage: str | None = None):
         if self.train_set is None:
             parts = [
-                build_dataset(self.data_cfg, split, self.model_config, training=True)
+                build_dataset(self.data_cfg, split, self.model_config, training=True, targets=True)
                 for split in self.data_cfg["train_splits"]
             ]
             train = parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
@@ -346,7 +360,11 @@ class GlissandoDataModule(pl.LightningDataModule):
             self.train_set = SkipBadSamples(train)
         if self.val_set is None and self.data_cfg.get("val_split"):
             val = build_dataset(
-                self.data_cfg, self.data_cfg["val_split"], self.model_config, training=False
+                self.data_cfg,
+                self.data_cfg["val_split"],
+                self.model_config,
+                training=False,
+                targets=True,
             )
             val = validation_samples(val, self.data_cfg)
             val = subset(val, self.data_cfg["max_val_samples"], self.seed + 1)

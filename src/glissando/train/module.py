@@ -317,6 +317,8 @@ class GlissandoLightningModule(pl.LightningModule):
                 terms = losses.glissando_loss(output, batch, self.loss_config)
                 metrics["val/loss_pose"] = terms["pose"]
                 metrics["val/loss_scale"] = terms["scale"]
+                if self.loss_config.w_nocs > 0:
+                    metrics["val/loss_nocs"] = terms["nocs"]
         rot = validation_rotation_errors(output.rotation.float(), batch)
         trans = 100.0 * (output.translation.float() - batch["t"].float()).norm(dim=-1)
         metrics["val/rot_err_deg"] = rot.mean()
