@@ -53,7 +53,7 @@ def test_chamfer_far_from_origin_and_symmetric():
     torch.testing.assert_close(chamfer_distance(x, y), chamfer_distance(y, x))
 
 
-@pytest.mark.parametrize("search", ["topk", "bound"])
+@pytest.mark.parametrize("search", ["topk", "bound", "numba"])
 def test_nearest_indices_independent_of_block_size_and_ties_lowest(search):
     x, y = _pair(3, 2, 90, 517, torch.float32)
     ref = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).argmin(dim=2)
@@ -87,10 +87,13 @@ def test_bounded_search_finds_the_explicit_nearest_point(case, dtype):
     x, y = x.to(dtype), y.to(dtype)
     ref = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).argmin(dim=2)
     assert torch.equal(nearest_neighbor_indices(x, y, search="bound"), ref)
-    # auto ("topk"): a nearest point too; on the lattice, where more than its 4 candidates can
+    # The compiled CPU search: the explicit distance itself, ties to the lowest index.
+    assert torch.equal(nearest_neighbor_indices(x, y, search="numba"), ref)
+    # topk: a nearest point too; on the lattice, where more than its 4 candidates can
     # tie, not always the lowest index of the tied ones.
     distance = ((x[:, :, None] - y[:, None]) ** 2).sum(-1)
-    found = distance.gather(2, nearest_neighbor_indices(x, y)[..., None]).squeeze(-1)
+    topk = nearest_neighbor_indices(x, y, search="topk")
+    found = distance.gather(2, topk[..., None]).squeeze(-1)
     torch.testing.assert_close(found, distance.gather(2, ref[..., None]).squeeze(-1))
     if case == "demo":  # the demo's Chamfer loss: values and gradients against the full matrix
         xr, yr = x.clone().requires_grad_(), y.clone().requires_grad_()
@@ -101,20 +104,46 @@ def test_bounded_search_finds_the_explicit_nearest_point(case, dtype):
             torch.testing.assert_close(a, c)
 
 
-def test_nearest_search_auto_is_the_top4_search(monkeypatch):
-    # The bound search measured slower on realistic clouds (docs/results.md): auto never picks it.
-    from glissando.ops import chamfer
+def test_nearest_search_auto_is_the_compiled_search_on_cpu(monkeypatch):
+    # The compiled search measured ~9x faster than the top-4 one on the demo's clouds and the
+    # bound search slower (docs/results.md): auto picks the first for CPU floats, never the
+    # bound search, and the top-4 search where the compiled one cannot run (bfloat16).
+    from glissando.ops import chamfer, nearest_cpu
 
     calls = []
-    real = chamfer._bounded_nearest
-    monkeypatch.setattr(chamfer, "_bounded_nearest", lambda *a: calls.append(1) or real(*a))
+    real_bound = chamfer._bounded_nearest
+    monkeypatch.setattr(
+        chamfer, "_bounded_nearest", lambda *a: calls.append("bound") or real_bound(*a)
+    )
+    real_compiled = nearest_cpu.nearest_indices_cpu
+    monkeypatch.setattr(
+        nearest_cpu, "nearest_indices_cpu", lambda *a: calls.append("numba") or real_compiled(*a)
+    )
     x, y = _pair(1, 2, 20, 30, torch.float32)
     nearest_neighbor_indices(x, y)
-    assert not calls
+    assert calls == ["numba"]
+    nearest_neighbor_indices(x.to(torch.bfloat16), y.to(torch.bfloat16))
+    assert calls == ["numba"]
     nearest_neighbor_indices(x, y, search="bound")
-    assert calls
+    assert calls == ["numba", "bound"]
     with pytest.raises(ValueError, match="search must be auto or one of"):
         nearest_neighbor_indices(x, y, search="fast")
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("batch,n,m", [(1, 1, 1), (3, 7, 1), (5, 33, 64), (4, 512, 512)])
+def test_the_compiled_search_is_the_explicit_argmin_on_any_thread_count(threads, batch, n, m):
+    x, y = _pair(batch + n + m, batch, n, m, torch.float32)
+    x, y = x.detach(), y.detach()
+    ref = ((x[:, :, None] - y[:, None]) ** 2).sum(-1).argmin(dim=2)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        assert torch.equal(nearest_neighbor_indices(x, y, search="numba"), ref)
+    finally:
+        torch.set_num_threads(previous)
+    empty = torch.zeros(0, 4, 3)
+    assert nearest_neighbor_indices(empty, torch.zeros(0, 5, 3), search="numba").shape == (0, 4)
 
 
 def test_chamfer_errors():

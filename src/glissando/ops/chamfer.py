@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import torch
 
+from glissando.ops import nearest_cpu
 from glissando.ops._checks import check_points, check_same_batch
 
 __all__ = ["chamfer_distance", "chamfer_distance_naive", "nearest_neighbor_indices"]
@@ -39,7 +40,7 @@ def _check(x: torch.Tensor, y: torch.Tensor) -> None:
 
 
 #: ``nearest_neighbor_indices(search=...)`` choices besides "auto".
-NEAREST_SEARCHES = ("topk", "bound")
+NEAREST_SEARCHES = ("topk", "bound", "numba")
 # Rounding-error bound of the expansion and of the explicit distance, in units of
 # eps * ((|x_c| + max |y_c|)^2 + (|x| + max |y|)^2) (about 4x the worst case of both).
 _BOUND_FACTOR = 64.0
@@ -65,14 +66,24 @@ def nearest_neighbor_indices(
     expansion has one entry within the bound of its minimum takes that entry (every other point
     is then farther in the explicit distance too); the few rows with several entries in the
     bound take the explicit minimum over those entries (lowest index among ties). It reads the
-    host once per block. ``"auto"`` is ``"topk"`` on every device: on the demo's clouds (B = 32,
-    N = 512, AVX2 CPU, 2026-12-22) the bound search measured 2.1-2.6x slower than the top-4
-    search except on near-collapsed clouds (docs/results.md, "Demo training step on the CPU").
+    host once per block. ``search="numba"`` (CPU tensors only) computes every explicit distance
+    in a compiled loop (:mod:`glissando.ops.nearest_cpu`): exact, ties to the lowest index,
+    no candidates. ``"auto"`` is ``"numba"`` for float32 / float64 CPU tensors where numba
+    imports and ``"topk"`` otherwise: on the demo's clouds (B = 32, N = 512, AVX2 CPU, 2026-12-22) the compiled search
+    took 5 ms per direction against the top-4 search's 46 ms, and the bound search measured
+    2.1-2.6x slower than the top-4 one (docs/results.md, "Demo training step on the CPU").
     """
     if search == "auto":
-        search = "topk"
+        compiled = x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+        search = "numba" if compiled and nearest_cpu.available() else "topk"
     if search not in NEAREST_SEARCHES:
         raise ValueError(f"search must be auto or one of {NEAREST_SEARCHES}, got {search!r}")
+    if search == "numba":
+        if x.device.type != "cpu" or y.device.type != "cpu":
+            raise ValueError(f"search='numba' runs on CPU tensors, got {x.device} and {y.device}")
+        if not nearest_cpu.available():
+            raise ValueError("search='numba' needs numba, which does not import here")
+        return nearest_cpu.nearest_indices_cpu(x, y)
     batch, num_x, _ = x.shape
     num_y = y.shape[1]
     num_cand = min(_CANDIDATES, num_y)
