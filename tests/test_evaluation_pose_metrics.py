@@ -71,9 +71,16 @@ def test_the_size_bound_is_reported_beside_the_size_and_translation_errors():
     assert bound["camera"]["scale_err_pct"] == pytest.approx(100 * scale_error_bound("camera"))
     c = math.sqrt(0.12 * 0.22)  # the camera range's geometric mean
     assert bound["camera"]["trans_err_cm"] == pytest.approx(100 * 0.6 * abs(c / 0.12 - 1))
+    # 10deg10cm of that predictor with an exact rotation: the camera's 21 cm miss fails; an
+    # object of near the range's geometric-mean size passes.
+    assert bound["camera"]["acc_10deg10cm"] == 0.0
+    near = [_record("camera", 5.0, [0, 0, 0.6], 0.16, [0, 0, 0.6], 0.2)]
+    object_metrics(near)
+    assert size_depth_bound(near, ["camera"])["camera"]["acc_10deg10cm"] == 1.0
     methods = {"Glissando-Net": aggregate(records, ["camera", "laptop"])}
     text = _method_tables(methods, ["camera", "laptop"], bound)
     size_table = text.split("### Size")[1]
     assert BOUND_LABEL in size_table and f"{100 * scale_error_bound('laptop'):.2f}" in size_table
+    assert BOUND_LABEL in text.split("### Pose: 10deg10cm")[1].split("###")[0]
     assert "### Rotation: median error" in text and "under 10 / 20 / 30 deg" in text
     assert BOUND_LABEL not in _method_tables(methods, ["camera", "laptop"])

@@ -150,21 +150,23 @@ def _category_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
 def size_depth_bound(records: Sequence[Mapping[str, Any]], categories: Sequence[str]) -> dict:
     """What a masked crop of a generated object can reveal (:mod:`glissando.synth.bounds`), in
     the shape of :func:`aggregate`: per category the lowest expected ``scale_err_pct`` of any
-    predictor that cannot see the size and the mean ``trans_err_cm`` it leaves on these
-    objects (true ``t``, ``s``), with ``overall`` the mean over categories. Only for datasets
-    the generator wrote (`glissando.synth.generate.is_generated_dataset`)."""
+    predictor that cannot see the size, the mean ``trans_err_cm`` it leaves on these objects
+    (true ``t``, ``s``) and, as ``acc_10deg10cm``, the share of them it places within 10 cm
+    (with an exact rotation: the highest 10deg10cm such a predictor reaches), with
+    ``overall`` the mean over categories. Only for datasets the generator wrote
+    (`glissando.synth.generate.is_generated_dataset`)."""
     from glissando.synth.bounds import scale_error_bound, translation_error_bound_cm
 
     rows = []
     for record in records:
         category = record["category"]
+        translation_cm = float(translation_error_bound_cm(record["t"], [record["s"]], category)[0])
         rows.append(
             {
                 "category": category,
                 "scale_err_pct": 100.0 * scale_error_bound(category),
-                "trans_err_cm": float(
-                    translation_error_bound_cm(record["t"], [record["s"]], category)[0]
-                ),
+                "trans_err_cm": translation_cm,
+                "acc_10deg10cm": float(translation_cm < 10.0),
             }
         )
     bound = aggregate(rows, categories)

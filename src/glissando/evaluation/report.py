@@ -168,7 +168,7 @@ def _method_tables(
         methods, categories, "app_0.2_gt_scale", "pct", second_metric="app_0.5_gt_scale"
     )
     text += "\n### Pose: 10deg10cm accuracy (higher is better)\n\n"
-    text += category_table(methods, categories, "acc_10deg10cm", "pct")
+    text += category_table(with_bound, categories, "acc_10deg10cm", "pct")
     text += "\n### Pose errors: mean rotation error (deg) / mean translation error (cm)\n\n"
     text += category_table(with_bound, categories, "rot_err_deg", second_metric="trans_err_cm")
     text += "\n### Rotation: median error (deg)\n\n"
