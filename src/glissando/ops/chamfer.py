@@ -69,8 +69,9 @@ def nearest_neighbor_indices(
     host once per block. ``search="numba"`` (CPU tensors only) computes every explicit distance
     in a compiled loop (:mod:`glissando.ops.nearest_cpu`): exact, ties to the lowest index,
     no candidates. ``"auto"`` is ``"numba"`` for float32 / float64 CPU tensors where numba
-    imports and ``"topk"`` otherwise: on the demo's clouds (B = 32, N = 512, AVX2 CPU, 2026-12-22) the compiled search
-    took 5 ms per direction against the top-4 search's 46 ms, and the bound search measured
+    imports and ``"topk"`` otherwise: on the demo's clouds (B = 32, N = 512, AVX2 CPU,
+    2026-12-22) the compiled search took 5 ms per direction against the top-4 search's 46 ms,
+    and the bound search measured
     2.1-2.6x slower than the top-4 one (docs/results.md, "Demo training step on the CPU").
     """
     if search == "auto":
