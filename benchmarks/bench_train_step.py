@@ -71,7 +71,14 @@ def synthetic_batch(model_config, b: int, seed: int) -> dict:
     image = torch.rand(b, 3, h, w, generator=g)
     image[:, :, : h // 8] = 0.0  # masked background rows, as input_masked crops have
     category_id = torch.randint(1, 7, (b,), generator=g)
+    mask = torch.ones(b, h, w)
+    mask[:, : h // 8] = 0.0
+    extra = {}
+    if getattr(model_config, "nocs_head", False):  # trees before the dense head have none
+        extra = {"nocs": (torch.rand(b, 3, h, w, generator=g) - 0.5) * mask[:, None]}
     return {
+        **extra,
+        "mask": mask,
         "image": image,
         "K_crop": K.expand(b, 3, 3).contiguous(),
         "points": torch.rand(b, model_config.num_points, 3, generator=g) - 0.5,

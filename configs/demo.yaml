@@ -35,6 +35,12 @@ model:
   rotation_frame: allocentric
   rotation_repr: axis_twist
   pose_prior: true
+  # A dense NOCS-map head on Feature 4, trained on the generator's _coord.png maps (a target at
+  # every object pixel), its map pooled into the pose head's input: under 10 deg 19.8-24.0% ->
+  # 30.7%, 10deg10cm 9.4-12.3% -> 14.9% on camera_test (docs/results.md, "Pose: a dense
+  # NOCS-map head").
+  nocs_head: true
+  nocs_to_pose: true
 data:
   dataset: nocs
   root: runs/demo/data
@@ -66,6 +72,7 @@ loss:
   # learned the training instances' sizes (15.5%, worse than the mean; docs/results.md, Pose).
   w_scale: 0.0
   w_category: 30.0
+  w_nocs: 10.0            # the NOCS map's mean distance per visible pixel (NOCS units)
   symmetry: canonicalize
 optim:
   optimizer: adam

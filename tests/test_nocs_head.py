@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -130,12 +132,16 @@ def test_the_term_is_weighted_into_the_loss_and_needs_its_inputs():
 
 
 def test_a_config_with_the_head_but_no_weight_or_the_reverse_is_refused():
+    demo = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
     with pytest.raises(UserError, match="model.nocs_head .* and loss.w_nocs .* go together"):
-        load_config("configs/demo.yaml", ["model.nocs_head=true"])
+        load_config(demo, ["loss.w_nocs=0"])
     with pytest.raises(UserError, match="go together"):
-        load_config("configs/demo.yaml", ["loss.w_nocs=1"])
-    config = load_config("configs/demo.yaml", ["model.nocs_head=true", "loss.w_nocs=1"])
-    assert config["model"]["nocs_head"] is True
+        load_config(demo, ["model.nocs_head=false", "model.nocs_to_pose=false"])
+    assert load_config(demo)["model"]["nocs_head"] is True
+    plain = load_config(
+        demo, ["model.nocs_head=false", "model.nocs_to_pose=false", "loss.w_nocs=0"]
+    )
+    assert plain["loss"]["w_nocs"] == 0
 
 
 def test_a_network_with_the_head_learns_a_map_on_fixed_crops():
