@@ -319,6 +319,15 @@ def test_crop_and_resize_nearest_dtypes_and_errors():
     np.testing.assert_array_equal(
         geo.crop_and_resize(rgb, (-0.5, -0.5, 16.5, 11.5), (17, 12), order=0), rgb
     )
+    # Nearest sampling of bytes, booleans and floats gives the values of sampling a float copy
+    # (it copies no image: the masks' and NOCS maps' path in the NOCS loader).
+    rng = np.random.default_rng(1)
+    for image in (rgb, rng.random((12, 17)) > 0.5, rng.random((12, 17, 3)).astype(np.float32)):
+        for box in ((-3.2, 1.1, 20.4, 9.7), (2.0, -4.0, 9.0, 3.0)):
+            fast = geo.crop_and_resize(image, box, (9, 7), order=0)
+            slow = geo.crop_and_resize(image.astype(np.float64), box, (9, 7), order=0)
+            assert fast.dtype == image.dtype
+            np.testing.assert_array_equal(fast.astype(np.float64), slow)
     # A 2x upscale of pixel (1, 1) = box (0.5, 0.5, 1.5, 1.5) samples u, v in {0.75, 1.25}; the
     # image 3 v + u is linear, so bilinear interpolation reproduces it exactly.
     ramp = np.arange(9.0).reshape(3, 3)

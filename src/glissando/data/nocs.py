@@ -323,10 +323,10 @@ class NOCSDataset(Dataset):
         map come from the same window and box, so they agree pixel for pixel."""
         if coord_window.ndim != 3:  # an empty window (box outside the frame)
             coord_window = np.zeros((1, 1, 3), np.uint8)
-        coord = decode_coord(coord_window, f"{base}_coord.png") - np.float32(0.5)
-        return np.ascontiguousarray(
-            geometry.crop_and_resize(coord, shifted, size, order=0).transpose(2, 0, 1)
-        )
+        # Nearest sampling first, on the PNG's bytes, then decode only the crop's pixels.
+        crop = geometry.crop_and_resize(coord_window, shifted, size, order=0)
+        coord = decode_coord(crop, f"{base}_coord.png") - np.float32(0.5)
+        return np.ascontiguousarray(coord.transpose(2, 0, 1))
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         import torch
@@ -353,8 +353,8 @@ class NOCSDataset(Dataset):
             visible_window = self._instance_pixels(mask_window, record)
             coord_window = None if coord is None else pil_window(coord, crop_box)[0]
         image = color_window_to_crop(window, shifted, size, f"{base}_color.png")
-        visible = geometry.crop_and_resize(
-            visible_window.astype(np.float32), shifted, size, order=0
+        visible = geometry.crop_and_resize(visible_window, shifted, size, order=0).astype(
+            np.float32
         )
         if rng is not None and self.color_jitter > 0:
             image = jitter_colors(image, rng, self.color_jitter)

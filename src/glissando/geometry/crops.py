@@ -175,7 +175,10 @@ def crop_and_resize(
     u, v, sx, sy = _source_coords(box, out_size)
     height, width = img.shape[:2]
     work_dtype = img.dtype if np.issubdtype(img.dtype, np.floating) else np.float64
-    src = img.astype(work_dtype, copy=False)
+    # Nearest sampling copies input values: it needs no float copy of the whole image (for a
+    # mask or a NOCS map that copy costs more than the sampling).
+    nearest_only = order == 0 and not antialias
+    src = img if nearest_only else img.astype(work_dtype, copy=False)
 
     if antialias and order == 1 and (sx < 1 or sy < 1):
         from scipy.ndimage import gaussian_filter
