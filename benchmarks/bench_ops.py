@@ -262,6 +262,36 @@ def bench_chamfer_single_thread(device: torch.device) -> None:
     )
 
 
+def bench_chamfer_searches(device: torch.device) -> None:
+    """The nearest-neighbour search of the Chamfer term on CPU tensors, both directions: the
+    compiled loop (``search="numba"``, what ``auto`` runs there) against the top-4 search of
+    the distance expansion, the same clouds, indices compared."""
+    if device.type != "cpu":
+        return
+    from glissando.ops import nearest_neighbor_indices
+
+    for batch, n in [(32, 512), (8, 2048)]:
+        x, y = clouds(batch, n, n, 1, device)
+        x, y = x.detach(), y.detach()
+
+        def both(search, x=x, y=y):
+            return (
+                nearest_neighbor_indices(x, y, search=search),
+                nearest_neighbor_indices(y, x, search=search),
+            )
+
+        t_numba = best_time(lambda: both("numba"), 3, device)
+        t_topk = best_time(lambda: both("topk"), 3, device)
+        same = all(torch.equal(a, b) for a, b in zip(both("numba"), both("topk")))
+        row(
+            f"chamfer NN search both ways B={batch} N=M={n}, {torch.get_num_threads()} threads",
+            f"{1000 * t_numba:.1f} ms",
+            f"top-4 search {1000 * t_topk:.1f} ms; indices equal: {same}",
+            f"{t_topk / t_numba:.1f}x",
+            None,
+        )
+
+
 # ---------------------------------------------------------------- EMD
 
 
@@ -493,6 +523,7 @@ def main() -> int:
     if args.only in (None, "chamfer"):
         bench_chamfer(device, args.quick)
         bench_chamfer_single_thread(device)
+        bench_chamfer_searches(device)
     if args.only in (None, "sampling"):
         bench_sampling(device, args.quick)
     if args.only in (None, "emd"):
