@@ -9,10 +9,14 @@ that one warm-up pass fills the decoded-window cache of ``data.cache_windows``),
 ``--steps`` timed steps. The first epoch of a real run also decodes every object's PNGs; that
 cost is the same whatever the worker count, only where it runs differs.
 
+``--per-sample``: instead, the loader's own cost, milliseconds per ``camera_train`` sample of
+``NOCSDataset`` as the demo builds it (64 x 64 masked crops, augmentation, the window cache
+warm, one thread), without and with the NOCS maps of ``model.nocs_head``.
+
 Usage (about 2 minutes on a 2-core CPU; the demo data from ``make demo``)::
 
     PYTHONPATH=src .venv/bin/python benchmarks/bench_demo_loader.py --data runs/demo/data
-        [--workers 0 1] [--samples 1200] [--steps 60]
+        [--workers 0 1] [--samples 1200] [--steps 60] [--per-sample]
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ def main() -> int:
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--samples", type=int, default=1200)
     parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--per-sample", action="store_true", help="the loader's ms per sample")
     args = parser.parse_args()
     if not (Path(args.data) / "CAMERA").is_dir():
         print(f"bench_demo_loader: {args.data}: no CAMERA folder (run make demo)", file=sys.stderr)
@@ -46,6 +51,8 @@ def main() -> int:
 
     print(f"CPU: {cpu_line()}; torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(f"load average at start {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    if args.per_sample:
+        return per_sample(args.data, args.samples)
     rows = []
     for workers in args.workers:
         overrides = [f"data.num_workers={workers}", f"data.max_train_samples={args.samples}"]
@@ -61,6 +68,38 @@ def main() -> int:
     print("|---:|---:|---:|")
     for workers, rate, data_ms in rows:
         print(f"| {workers} | {rate:.2f} | {data_ms:.1f} |")
+    return 0
+
+
+def per_sample(root: str, count: int) -> int:
+    import torch
+
+    from glissando.data.nocs import NOCSDataset
+
+    torch.set_num_threads(1)
+    print("| NOCS maps | ms per sample |")
+    print("|---|---:|")
+    for nocs_maps in (False, True):
+        dataset = NOCSDataset(
+            root,
+            "camera_train",
+            image_size=64,
+            n_points=512,
+            augment=True,
+            cache_windows=True,
+            mask_background=True,
+            nocs_maps=nocs_maps,
+            progress=False,
+        )
+        indices = range(min(count, len(dataset)))
+        for i in indices:  # fills the window cache
+            dataset[i]
+        dataset.set_epoch(1)
+        start = time.perf_counter()
+        for i in indices:
+            dataset[i]
+        seconds = (time.perf_counter() - start) / len(indices)
+        print(f"| {'with' if nocs_maps else 'without'} | {1000 * seconds:.2f} |")
     return 0
 
 
