@@ -220,13 +220,33 @@ def test_models_that_take_the_category_export_a_category_input(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "rotation_repr, axis_bins", [("6d", 0), ("axis_twist", 0), ("axis_twist", 32)]
+    "rotation_repr, axis_bins, nocs",
+    [
+        ("6d", 0, False),
+        ("axis_twist", 0, False),
+        ("axis_twist", 32, False),
+        ("axis_twist", 0, True),
+    ],
 )
-def test_pose_options_export_camera_frame_poses_equal_to_pytorch(rotation_repr, axis_bins):
-    """The allocentric frame, the 6D / axis-twist heads (with a regressed or a classified axis)
-    and the category-mean prior are part of the exported graph: onnxruntime returns the same
-    camera-frame pose as the network."""
-    model = perturbed_tiny_model(rotation_repr=rotation_repr, axis_bins=axis_bins, **POSE_OPTIONS)
+def test_pose_options_export_camera_frame_poses_equal_to_pytorch(rotation_repr, axis_bins, nocs):
+    """The allocentric frame, the 6D / axis-twist heads (with a regressed or a classified axis),
+    the category-mean prior and the NOCS map read by the pose head are part of the exported
+    graph: onnxruntime returns the same camera-frame pose as the network."""
+    model = perturbed_tiny_model(
+        rotation_repr=rotation_repr,
+        axis_bins=axis_bins,
+        nocs_head=nocs,
+        nocs_to_pose=nocs,
+        **POSE_OPTIONS,
+    )
+    if nocs:  # the map reaches the pose: another map, another pose
+        image, K = _random_inputs(model.config, 2, 3)
+        category_id = torch.tensor([1, 4])
+        with torch.inference_mode():
+            before = model(image, K, category_id=category_id).rotation
+            model.nocs_head.out.bias += 0.3
+            after = model(image, K, category_id=category_id).rotation
+        assert (before - after).abs().max() > 1e-4
     model.set_pose_prior(
         torch.log(torch.linspace(0.1, 0.4, 6)), torch.tensor([[0.02, -0.01, -1.2]]).repeat(6, 1)
     )
