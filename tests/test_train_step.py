@@ -197,7 +197,12 @@ def test_paper_training_step_under_bf16_mixed(monkeypatch):
 @contextlib.contextmanager
 def sync_free_except_emd(monkeypatch):
     """Value checks as on a GPU and every host sync an error, except inside the EMD assignment
-    solver (iterative, it stops on the data: it syncs by design)."""
+    solver (iterative, it stops on the data: it syncs by design). The Chamfer search takes the
+    path GPU tensors take (the top-4 search): the compiled loop for CPU tensors reads them as
+    numpy arrays, which on a CPU is no synchronisation and never runs on a GPU."""
+    from glissando.ops import nearest_cpu
+
+    monkeypatch.setattr(nearest_cpu, "available", lambda: False)
     with value_checks("never"), forbid_host_sync() as guard:
         solver = emd_module.emd_assignment
 
@@ -367,7 +372,7 @@ def test_a_non_finite_loss_is_reported_after_a_sync_free_step(monkeypatch):
         return terms
 
     monkeypatch.setattr(losses, "glissando_loss", poisoned)
-    with value_checks("never"), forbid_host_sync():
+    with sync_free_except_emd(monkeypatch):
         for batch_idx in range(4):
             module.training_step(batch, batch_idx)
     with pytest.raises(Exception, match=r"non-finite training loss at step 0 \(epoch 0, batch 1\)"):
