@@ -1,9 +1,9 @@
 # The `make demo` run: GlissandoConfig.demo() (64x64 crops, 512 points) trained on the
 # synthetic NOCS-format set that `glissando demo` generates (2,000 training frames of 240
 # instances per category, no distractors; glissando.demo.DEMO_DATA), sized for a 2-core CPU
-# (with the cached crop windows 2,580 steps took 13 min at 3.2 steps/s on an AVX-512 CPU,
-# 2026-12-20, and 17 min at 2.5 steps/s on an AVX2 one, 2026-12-22). Measured
-# results and the diagnosis behind every choice below: docs/results.md, Demo.
+# (2,580 steps took 13 min at 3.2 steps/s on an AVX-512 CPU, 2026-12-20, and with the NOCS-map
+# head and the compiled Chamfer search 903 s at 2.86 steps/s on an AVX2 one, 2026-12-22).
+# Measured results and the diagnosis behind every choice below: docs/results.md, Demo.
 name: demo
 seed: 0
 model:
@@ -78,11 +78,13 @@ optim:
   optimizer: adam
   lr: 1.0e-3
   weight_decay: 0.0
-  milestones: [10, 14]
+  milestones: [9, 13]
   gammas: [0.3, 0.3]
   warmup_steps: 30
 trainer:
-  max_epochs: 15
+  # 14 epochs (2,408 steps): with the NOCS-map head 15 epochs made `make demo` take 1,191 s on
+  # a fresh clone on the 2-core AVX2 machine, 9 s under its 20 minutes (docs/results.md, Demo).
+  max_epochs: 14
   batch_size: 32
   accelerator: cpu
   devices: 1
