@@ -218,9 +218,7 @@ def _loss_on_first_samples(checkpoint: Path, count: int = 8) -> float:
     model, hparams = load_training_checkpoint(checkpoint)
     config = hparams["train"]
     # targets: what the training loss reads besides the sample (the NOCS maps of nocs_head).
-    data = build_dataset(
-        config["data"], "camera_train", model.config, training=False, targets=True
-    )
+    data = build_dataset(config["data"], "camera_train", model.config, training=False, targets=True)
     batch = collate([data[i] for i in range(count)])
     model.train()
     with torch.no_grad():
