@@ -70,8 +70,8 @@ def nearest_neighbor_indices(
     in a compiled loop (:mod:`glissando.ops.nearest_cpu`): exact, ties to the lowest index,
     no candidates. ``"auto"`` is ``"numba"`` for float32 / float64 CPU tensors where numba
     imports and ``"topk"`` otherwise: on the demo's clouds (B = 32, N = 512, AVX2 CPU,
-    2026-12-22) the compiled search took 5 ms per direction against the top-4 search's 46 ms,
-    and the bound search measured
+    2026-12-22) the compiled search took 8.0 ms for both directions against the top-4 search's
+    65.9 ms (docs/ops.md), and the bound search measured
     2.1-2.6x slower than the top-4 one (docs/results.md, "Demo training step on the CPU").
     """
     if search == "auto":

@@ -6,9 +6,9 @@ distance ``(x0 - y0)^2 + (x1 - y1)^2 + (x2 - y2)^2`` in the input dtype, the fir
 among exact ties: the definition of the naive twin, computed point by point instead of through
 the matrix-product expansion, so no candidate re-check is needed. Why: the clouds have three
 coordinates, so the expansion is a matrix product with an inner dimension of 3, which BLAS runs
-far below its peak, and the top-4 selection after it costs as much again; on the demo's
-Chamfer loss (32 clouds of 512 points, one AVX2 core) this kernel took 5 ms per direction
-against 46 ms (docs/results.md, "Demo training step on the CPU").
+far below its peak, and the top-4 selection after it costs as much again; for the demo's
+Chamfer loss (32 clouds of 512 points, both directions, 2 AVX2 threads) this kernel took 8.0 ms
+against 65.9 ms (docs/ops.md, `benchmarks/bench_ops.py --only chamfer`).
 
 The clouds of a batch are split across ``torch.get_num_threads()`` threads (the kernel
 releases the GIL), so a run limited to one thread stays on one.
