@@ -361,7 +361,9 @@ def test_all_zero_costs_terminate_on_every_cpu_path():
 
 
 def test_numpy_fallback_when_numba_is_missing(monkeypatch):
-    monkeypatch.setattr(numba_module, "numba", None)
+    from glissando.ops import compiled
+
+    monkeypatch.setattr(compiled, "numba", None)
     assert auction_cpu_path() == "numpy"
     x, y = _pair(11, 2, 200, torch.float32, shape_like=True)
     perm, exact, approx = _exact_and_auction(x, y)

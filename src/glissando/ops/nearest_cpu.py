@@ -21,26 +21,18 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-try:  # a dependency (pyproject.toml); without it `nearest_neighbor_indices` uses "topk"
-    import numba
-except ImportError:  # pragma: no cover - exercised only on installs without numba
-    numba = None
+from glissando.ops import compiled
 
 __all__ = ["available", "nearest_indices_cpu"]
 
 
 def available() -> bool:
-    """Whether the compiled search can run (numba imports)."""
-    return numba is not None
+    """Whether the compiled search can run (numba imports; without it
+    `nearest_neighbor_indices` uses ``"topk"``)."""
+    return compiled.numba is not None
 
 
-def _njit(function):
-    if numba is None:
-        return function
-    return numba.njit(cache=True, nogil=True)(function)
-
-
-@_njit
+@compiled.njit
 def _nearest_rows(x, y_t, out, distances):
     """``x (B, N, 3)``, ``y_t (B, 3, M)`` (contiguous rows of coordinates), ``out (B, N)``
     int64, ``distances (M,)`` scratch of the input dtype. The distance row is written first (a
@@ -67,7 +59,7 @@ def _nearest_rows(x, y_t, out, distances):
 def nearest_indices_cpu(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """``x (B, N, 3)``, ``y (B, M, 3)`` CPU float tensors of one dtype -> ``(B, N)`` int64
     indices into ``y`` (module docstring). The caller checks shapes and dtypes."""
-    if numba is None:  # pragma: no cover - the caller asks `available()` first
+    if not available():  # pragma: no cover - the caller asks `available()` first
         raise RuntimeError("nearest_indices_cpu needs numba")
     x_np = np.ascontiguousarray(x.detach().numpy())
     y_t = np.ascontiguousarray(y.detach().numpy().transpose(0, 2, 1))

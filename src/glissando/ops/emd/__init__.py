@@ -34,7 +34,7 @@ import itertools
 
 import torch
 
-from glissando.ops.emd import numba_auction as _numba_module
+from glissando.ops import compiled
 from glissando.ops.emd._common import (
     _CPU_PATHS,
     _MAX_ROUNDS,
@@ -60,7 +60,7 @@ __all__ = [
 def auction_cpu_path() -> str:
     """Which implementation ``method="auction"`` runs on CPU tensors: ``"numba"`` (compiled
     Gauss-Seidel auction) when numba imports, else ``"numpy"`` (vectorised auction)."""
-    return "numba" if _numba_module.numba is not None else "numpy"
+    return "numba" if compiled.numba is not None else "numpy"
 
 
 @torch.no_grad()
@@ -155,7 +155,7 @@ def auction_assignment(
             _auction_torch, cost, rel_tol, scale_factor, max_rounds, phase_tail_fraction, stats
         )
     if cpu_path == "numba":
-        if _numba_module.numba is None:
+        if compiled.numba is None:
             raise ValueError('cpu_path="numba" needs numba, which does not import here')
         perm = _auction_numba(
             cost.detach().to(torch.float32).contiguous().numpy(), rel_tol, scale_factor, max_rounds
@@ -185,7 +185,7 @@ def _auction_from_points(
     if cpu_path is None:
         cpu_path = auction_cpu_path()
     if x.device.type == "cpu" and cpu_path == "numba":
-        if _numba_module.numba is None:
+        if compiled.numba is None:
             raise ValueError('cpu_path="numba" needs numba, which does not import here')
         return torch.from_numpy(_auction_numba_points(x, y, rel_tol))
     xs = x.detach().to(torch.float32)

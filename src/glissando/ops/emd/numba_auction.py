@@ -7,6 +7,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+# Where numba does not import the numpy auction stands in (``auction_cpu_path()``); the kernels
+# below are then plain functions, never called.
+from glissando.ops.compiled import njit as _njit
 from glissando.ops.emd._common import (
     _EPS_FLOOR,
     _MAX_ROUNDS,
@@ -14,12 +17,6 @@ from glissando.ops.emd._common import (
     _TARGET_FACTOR,
     _map_on_threads,
 )
-
-try:  # a dependency (pyproject.toml); the numpy auction stands in where it does not import
-    import numba
-except ImportError:  # pragma: no cover - exercised only on installs without numba
-    numba = None
-
 
 # First-phase eps of the compiled path: max cost / this (the numpy path starts at / 4).
 # Measured per cloud, one thread, the benchmark's clouds: N=512 2.8-3.6 ms against 3.2-3.8 ms
@@ -30,15 +27,6 @@ _NUMBA_START_DIVISOR = 30.0
 # updates are independent selects that LLVM vectorises, which it does not do for one running
 # minimum without fast-math (measured: 1.4-1.5x faster scans at N=512 and 2048).
 _LANES = 16
-
-
-def _njit(function):
-    """``numba.njit`` with the on-disk cache (compiled once per machine and numba version, a
-    few seconds) and the GIL released (a batch's clouds run on threads); where numba does not
-    import, the plain function (never called then: ``auction_cpu_path()`` is ``"numpy"``)."""
-    if numba is None:
-        return function
-    return numba.njit(cache=True, nogil=True)(function)
 
 
 @_njit
