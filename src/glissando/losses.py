@@ -524,8 +524,11 @@ def _glissando_loss_float32(
     else:
         terms["kld"] = zero
     terms["rotation"] = zero
-    if config.rotation_loss == "axes":
+    # The metric's rule, read once for the rotation and the NOCS-map terms.
+    axis_only = None
+    if config.rotation_loss == "axes" or config.w_nocs > 0:
         axis_only = _compared_by_axis(batch, config.symmetry, R_gt)
+    if config.rotation_loss == "axes":
         if getattr(output, "twist_logits", None) is not None:
             terms["rotation"] = axis_twist_loss(output, R_gt, axis_only).mean()
         else:
@@ -562,10 +565,7 @@ def _glissando_loss_float32(
                     "loaded for models with model.nocs_head)"
                 )
         terms["nocs"] = nocs_map_loss(
-            nocs_map.float(),
-            batch["nocs"].float(),
-            batch["mask"].float(),
-            _compared_by_axis(batch, config.symmetry, R_gt),
+            nocs_map.float(), batch["nocs"].float(), batch["mask"].float(), axis_only
         ).mean()
     total = (
         config.w_shape * terms["shape"]

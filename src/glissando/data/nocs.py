@@ -321,8 +321,6 @@ class NOCSDataset(Dataset):
         caller zeroes those off the visible mask). Sampled at the nearest pixel, as the mask is,
         so that no coordinate is blended with the background's or another object's; mask and
         map come from the same window and box, so they agree pixel for pixel."""
-        if coord_window.ndim != 3:  # an empty window (box outside the frame)
-            coord_window = np.zeros((1, 1, 3), np.uint8)
         # Nearest sampling first, on the PNG's bytes, then decode only the crop's pixels.
         crop = geometry.crop_and_resize(coord_window, shifted, size, order=0)
         coord = decode_coord(crop, f"{base}_coord.png") - np.float32(0.5)
